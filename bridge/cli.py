@@ -44,6 +44,18 @@ def _parser() -> argparse.ArgumentParser:
                      help="companion interface (mock/px4): actuators (PX4 <= v1.13) or rates (v1.14+)")
     run.add_argument("--free-run", action="store_true",
                      help="px4 mode: PX4 built without lockstep (px4_sitl_nolockstep): real-time simulator")
+    run.add_argument("--px4-sitl", metavar="LAUNCHER", default=None,
+                     help="px4 mode: start PX4 with this launcher (default: $QUADLINK_PX4_SITL; without either, "
+                          "attach to a PX4 you started)")
+    run.add_argument("--attach", action="store_true",
+                     help="px4 mode: attach to a running PX4 (instance --px4-instance) even if $QUADLINK_PX4_SITL is set")
+    run.add_argument("--v1.15", dest="px4_v115", action="store_true",
+                     help="px4 mode: PX4 v1.15 (lockstep; rates interface only)")
+    run.add_argument("--px4-instance", type=int, default=None, metavar="N",
+                     help="px4 mode: PX4 instance (ports 4560+N, 14540+N); default a free one, or 0 when attaching")
+    run.add_argument("--mixer", choices=("quad_x", "quad_w"), default="quad_x",
+                     help="px4 mode, actuators interface: the mixer of the attached PX4's airframe "
+                          "(quad_x: quadlink's airframe; quad_w: PX4's iris)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar even on a terminal")
     val = sub.add_parser("validate", help="check a scenario file and exit")
     _scenario_args(val)
@@ -63,6 +75,11 @@ def _load(args: argparse.Namespace):
     from .scenario import load_scenario
 
     overrides = list(args.overrides)
+    name = getattr(args, "controller", None)
+    if name:
+        # before the user's --set, so that they are validated against the controller that flies
+        mode = "open_loop" if name == "px4_pid" else "speed_loop"
+        overrides = [f"controller.name={name}", f"esc.mode={mode}"] + overrides
     if args.seed is not None:
         overrides.append(f"seed={args.seed}")
     return load_scenario(args.scenario, overrides)
@@ -77,10 +94,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         scenario = _load(args)
-        if getattr(args, "controller", None):
-            from .runner import with_controller
-
-            scenario = with_controller(scenario, args.controller)
         if args.command == "compare":
             names = [c.strip() for c in args.controllers.split(",") if c.strip()]
             bad = [c for c in names if c not in CONTROLLERS]
@@ -107,9 +120,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             res = run_mock(scenario, args.out, progress=prog, interface=args.interface or "actuators")
         elif args.mode == "px4":
             from .mock_run import run_px4
+            from .px4_sitl import default_launcher
 
-            res = run_px4(scenario, args.out, progress=prog, interface=args.interface or "rates",
-                          free_run=args.free_run)
+            launcher = None if args.attach else (args.px4_sitl or default_launcher())
+            interface = args.interface or ("actuators" if args.free_run else "rates")
+            if args.px4_v115 and interface == "actuators":
+                print("quadlink: --v1.15: PX4 v1.14+ removed actuator setpoints over MAVLink; use --interface rates",
+                      file=sys.stderr)
+                return EXIT_BAD_INPUT
+            res = run_px4(scenario, args.out, progress=prog, interface=interface, free_run=args.free_run,
+                          launcher=launcher, version="v1.15" if args.px4_v115 else "v1.13",
+                          instance=args.px4_instance, mixer=args.mixer)
         else:
             res = run_inprocess(scenario, args.out, progress=prog)
         _print_result(res.summary, res.out_dir)

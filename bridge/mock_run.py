@@ -64,6 +64,7 @@ import numpy as np
 import yaml
 
 from .logging import LogWriter, read_log, standard_columns
+from .px4_sitl import Px4LaunchError
 from .runner import Progress, RunResult, _write_report, default_out_dir, summarize
 from .scenario import Scenario, scenario_to_dict
 
@@ -141,30 +142,52 @@ def run_mock(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, 
 
 def run_px4(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, *,
             progress: bool | None = None, write_report: bool = True, wall_timeout_s: float | None = None,
-            control_rate_hz: float = 1e6 / PX4_STEP_US, interface: str = "rates", free_run: bool = False) -> RunResult:
-    """Simulator + companion against a PX4 SITL already running (``none_iris``, see the README).
+            control_rate_hz: float = 1e6 / PX4_STEP_US, interface: str = "rates", free_run: bool = False,
+            launcher: str | os.PathLike[str] | None = None, version: str = "v1.13", instance: int | None = None,
+            mixer: str = "quad_x") -> RunResult:
+    """Simulator + companion against PX4 SITL: started here from ``launcher``, or already running.
 
-    PX4 connects to the simulator on TCP 4560 and sends to the companion on
-    UDP 14540. A lockstep PX4 build refuses actuator setpoints, so the default
-    interface is ``rates``; ``free_run`` is for ``px4_sitl_nolockstep`` builds
-    (simulator paced at real time, ``actuators`` interface possible). PX4's
-    iris uses the quad W mixer, which the companion inverts. The HIL step
-    stays PX4's 4000 us whatever the scenario's controller rate; the wind
-    starts at the first armed motor command (PX4 may idle the motors from
-    arming on, a few hundred ms before the companion's flight starts).
+    With a ``launcher`` (``bridge.px4_sitl``) PX4 runs in ``out/px4`` on
+    quadlink's airframe for this vehicle (``bridge/px4/airframes``), on a
+    free instance, and is stopped by PID at the end; ``px4.out`` and
+    ``px4.ulg`` stay in the run directory. Without one, a PX4 the user
+    started on ``instance`` (default 0) is used: it must fly quadlink's
+    airframe (or pass ``mixer="quad_w"`` for PX4's iris). ``free_run`` is for
+    ``px4_sitl_nolockstep`` builds: the simulator runs at real time and the
+    ``actuators`` interface is possible. The companion flies on PX4's
+    estimate, with the simulator's ODOMETRY fused as vision when the
+    scenario's ``controller.state_source`` is ``ekf2_vision``. The HIL step
+    is PX4's 4000 us; the wind starts at the first armed motor command.
     """
+    from .px4_sitl import Px4Process
+
+    vision = scenario.controller.state_source == "ekf2_vision"
+    out = Path(out_dir) if out_dir is not None else default_out_dir(scenario, f"{scenario.controller.name}-px4")
+    px4 = None
+    if launcher is not None:
+        px4 = Px4Process(launcher, out, version=version, lockstep=not free_run, instance=instance, vision=vision)
+        ports = px4.ports
+    else:
+        from .px4_sitl import Px4Ports
+
+        ports = Px4Ports(0 if instance is None else int(instance))
     sim_args = ["--speed", "1", "--free-run"] if free_run else ["--speed", "0"]
-    sim_args += ["--step-us", str(PX4_STEP_US), "--wind-clock", "takeoff"]
-    return _run_chain(scenario, out_dir, "px4", "tcp://127.0.0.1:4560", "udp://127.0.0.1:14540",
-                      with_autopilot=False, sim_args=sim_args, autopilot_args=[], airframe="quad_w",
+    sim_args += ["--step-us", str(PX4_STEP_US), "--wind-clock", "takeoff",
+                 "--odometry-as", "vision" if vision else "mocap"]
+    return _run_chain(scenario, out, "px4", f"tcp://127.0.0.1:{ports.hil_tcp}",
+                      f"udp://127.0.0.1:{ports.offboard_udp}",
+                      with_autopilot=False, sim_args=sim_args, autopilot_args=[], airframe=mixer,
                       interface=interface, progress=progress, write_report=write_report,
-                      wall_timeout_s=wall_timeout_s, control_rate_hz=control_rate_hz, step_us=PX4_STEP_US)
+                      wall_timeout_s=wall_timeout_s, control_rate_hz=control_rate_hz, step_us=PX4_STEP_US,
+                      px4=px4, extra={"px4": {"version": version, "lockstep": not free_run,
+                                              "instance": ports.instance, "started_by_quadlink": px4 is not None,
+                                              "state_source": scenario.controller.state_source}})
 
 
 def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, with_autopilot: bool,
                sim_args: list[str], autopilot_args: list[str], airframe: str, interface: str,
                progress: bool | None, write_report: bool, wall_timeout_s: float | None, control_rate_hz: float,
-               step_us: int) -> RunResult:
+               step_us: int, px4: Any = None, extra: dict[str, Any] | None = None) -> RunResult:
     out = Path(out_dir) if out_dir is not None else default_out_dir(scenario, f"{scenario.controller.name}-{mode}")
     out.mkdir(parents=True, exist_ok=True)
     resolved = out / "scenario.yaml"
@@ -189,6 +212,8 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
                                                 "--interface", interface, "--rate", f"{control_rate_hz:g}",
                                                 "--log", str(out / "offboard.csv"), "--stats",
                                                 str(out / "offboard_stats.json"), "--timeout", f"{bound:g}"], out)
+        if px4 is not None:
+            px4.start()
         off = procs["offboard"]
         while off.poll() is None:
             if time.perf_counter() - wall0 > bound + 10:
@@ -198,6 +223,8 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
                 if procs[name].poll() is not None:
                     status, error = ("failed", f"quadlink {name} exited early (code {procs[name].returncode}); "
                                                f"see {name}.stderr.txt")
+            if px4 is not None and not px4.alive:
+                status, error = "failed", f"PX4 exited early (code {px4.proc.returncode}); see px4.out"
             if status == "failed":
                 break
             bar.update(_count_rows(out / "offboard.csv") / control_rate_hz)
@@ -206,12 +233,20 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
             status, error = "failed", f"quadlink offboard exited with code {off.returncode}; see offboard.stderr.txt"
     except KeyboardInterrupt:
         status, error = "interrupted", "interrupted by the user (Ctrl-C)"
+    except Px4LaunchError as e:
+        status, error = "failed", str(e)
     finally:
         # the companion first (it is done or stuck), then the autopilot; the simulator (--exit-on-disconnect)
-        # leaves when the autopilot does, writing its log and statistics: it gets a moment for that
-        for name in ("offboard", "autopilot", "sim"):
+        # leaves when the autopilot does, writing its log and statistics: it gets a moment for that. PX4
+        # goes before the simulator: a lockstep PX4 whose simulator is gone ignores SIGTERM
+        for name in ("offboard", "autopilot"):
             if name in procs:
-                codes[name] = _stop(procs[name], grace_s=5.0 if name == "sim" and with_autopilot else 0.0)
+                codes[name] = _stop(procs[name])
+        if px4 is not None:
+            codes["px4"] = px4.stop()
+            px4.collect()
+        if "sim" in procs:
+            codes["sim"] = _stop(procs["sim"], grace_s=5.0 if with_autopilot else 0.0)
         bar.close()
     wall_s = time.perf_counter() - wall0
     crashed = _join_logs(scenario, out, control_rate_hz)
@@ -220,7 +255,7 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
     summary = summarize(scenario, out, status, error, wall_s, _flight_s(out), "" if not crashed else "see sim_truth.csv",
                         extra={"mode": mode, "interface": interface, "control_rate_hz": control_rate_hz,
                                "step_us": step_us, "process_exit_codes": codes,
-                               "mavlink": _link_stats(out, step_us)})
+                               "mavlink": _link_stats(out, step_us), **(extra or {})})
     if write_report:
         _write_report(out, summary)
     return RunResult(out, summary, summary["exit_code"])
@@ -293,6 +328,20 @@ def _link_stats(out: Path, step_us: int) -> dict[str, Any]:
     return {"hil": hil, "api": api, "programs": programs}
 
 
+def clock_offset_us(truth: dict[str, np.ndarray]) -> float:
+    """The autopilot's clock minus the simulator's, measured on the HIL link (median; 0 when unknown).
+
+    In lockstep every HIL_ACTUATOR_CONTROLS carries the time of the HIL_SENSOR
+    it answers (0). PX4 built without lockstep stamps its host monotonic clock
+    (~1,600 s here), and so do the ODOMETRY messages the companion logs.
+    """
+    off = truth.get("autopilot_clock_offset_us")
+    if off is None:
+        return 0.0
+    off = off[np.isfinite(off)]
+    return float(np.median(off)) if len(off) else 0.0
+
+
 def _join_logs(scenario: Scenario, out: Path, control_rate_hz: float) -> bool:
     """Join the simulator's truth and the companion's steps into ``log.csv``; True if the vehicle crashed."""
     n = scenario.plant.airframe.n_rotors
@@ -307,12 +356,13 @@ def _join_logs(scenario: Scenario, out: Path, control_rate_hz: float) -> bool:
         crashed = bool(truth["crashed"].max() > 0)
         flying = (comp["t_s"] >= -1e-9) & (comp["t_s"] <= scenario.duration_s + 1e-9)
         t_truth = truth["time_usec"]
+        offset = clock_offset_us(truth)
         omega_max = scenario.vehicle.motor.omega_max_rad_s
         idx = {c: i for i, c in enumerate(cols)}
         row = np.full(len(cols), np.nan)
         for k in np.flatnonzero(flying):
             # The truth the companion's measurement came from: the HIL step at its time_usec.
-            j = int(np.searchsorted(t_truth, comp["time_usec"][k], side="right")) - 1
+            j = int(np.searchsorted(t_truth, comp["time_usec"][k] - offset, side="right")) - 1
             if j < 0:
                 continue
             row[:] = np.nan

@@ -9,6 +9,8 @@ asked and sent, and ``bridge.mock_run`` joins the two on the HIL clock
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from .logging import LogWriter
@@ -22,14 +24,20 @@ def truth_columns(n: int) -> list[str]:
             + [f"omega_esc_ref_{i}_rad_s" for i in m] + [f"voltage_{i}_V" for i in m]
             + ["v_bat_V", "battery_current_A", "wind_vx_m_s", "wind_vy_m_s", "wind_vz_m_s",
                "wind_Fx_N", "wind_Fy_N", "wind_Fz_N", "wind_Tx_N_m", "wind_Ty_N_m", "wind_Tz_N_m"]
-            + [f"sat_voltage_{i}" for i in m] + ["landed", "crashed"])
+            + [f"sat_voltage_{i}" for i in m] + ["landed", "crashed", "autopilot_clock_offset_us"])
 
 
 class TruthLog:
-    """One row of ``truth_columns`` per ``write()``, from ``sim.truth``."""
+    """One row of ``truth_columns`` per ``write()``, from ``sim.truth``.
 
-    def __init__(self, path: str, sim) -> None:
+    ``clock_offset()``: the autopilot's clock minus the simulator's, as last
+    measured on the HIL link (None: not yet; NaN in the log), which joins a
+    companion's log stamped on the autopilot's clock to this one.
+    """
+
+    def __init__(self, path: str, sim, clock_offset: Callable[[], int | None] = lambda: None) -> None:
         self.sim = sim
+        self.clock_offset = clock_offset
         self.n = sim.n
         self.writer = LogWriter(path, truth_columns(self.n))
         self._row = np.zeros(len(self.writer.columns))
@@ -55,6 +63,8 @@ class TruthLog:
         row[k:k + n] = tr.voltage_saturated
         row[k + n] = 1.0 if tr.landed else 0.0
         row[k + n + 1] = 1.0 if tr.crashed else 0.0
+        off = self.clock_offset()
+        row[k + n + 2] = float("nan") if off is None else off
         self.writer.write_row(row)
 
     def close(self) -> None:

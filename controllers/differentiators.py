@@ -102,6 +102,12 @@ class LevantDifferentiator:
             s1[i] = a1 + dt * v1
             s2[i] = a2 + dt * v2
 
+    def set_dt(self, dt_s: float) -> None:
+        """Use ``dt_s`` from the next sample on (a measured, possibly irregular step)."""
+        if not dt_s > 0:
+            raise ParamError("dt_s", "> 0", dt_s)
+        self.dt = float(dt_s)
+
     def estimates(self) -> np.ndarray:
         """(3, n) array [f, f', f''] (allocates; for tests and logs)."""
         return np.array([self.z0, self.z1, self.z2])
@@ -125,9 +131,31 @@ class FilteredDifferentiator:
             raise ParamError("order", "2 or 3", order)
         self.n = int(n_channels)
         self.w = float(bandwidth_rad_s)
-        self.dt = float(dt_s)
         self.order = order
-        w = self.w
+        self._discretised: dict[int, tuple] = {}  # step in ns -> (phi, g_u, g_du)
+        self.set_dt(dt_s)
+        self._out2 = (self.w * self.w, 2.0 * self.w)
+        self.z0 = [0.0] * self.n
+        self.z1 = [0.0] * self.n
+        self.z2 = [0.0] * self.n
+        self._prev = [0.0] * self.n
+        self._started = False
+
+    def set_dt(self, dt_s: float) -> None:
+        """Use step ``dt_s`` from the next sample on; discretisations are cached per nanosecond of step."""
+        if not dt_s > 0:
+            raise ParamError("dt_s", "> 0", dt_s)
+        key = int(round(dt_s * 1e9))
+        d = self._discretised.get(key)
+        if d is None:
+            if len(self._discretised) >= 256:  # a jittery clock: keep the cache bounded
+                self._discretised.clear()
+            d = self._discretised[key] = self._discretise(float(dt_s))
+        self.dt = float(dt_s)
+        self._phi, self._g_u, self._g_du = d
+
+    def _discretise(self, dt_s: float) -> tuple:
+        w, order = self.w, self.order
         coeffs = np.poly(np.full(order, -w))  # (s + w)^n, highest power first
         m = order
         # Augmented state [x_0 .. x_{m-1}, u, u_dot], u linear over the step.
@@ -138,15 +166,10 @@ class FilteredDifferentiator:
         big[m - 1, m] = w ** m
         big[m, m + 1] = 1.0
         E = expm(big * dt_s)
-        self._phi = tuple(tuple(float(v) for v in row[:m]) for row in E[:m])
-        self._g_u = tuple(float(v) for v in E[:m, m])  # from u(k-1)
-        self._g_du = tuple(float(v) / dt_s for v in E[:m, m + 1])  # from (u(k) - u(k-1)) / dt
-        self._out2 = (w * w, 2.0 * w)
-        self.z0 = [0.0] * self.n
-        self.z1 = [0.0] * self.n
-        self.z2 = [0.0] * self.n
-        self._prev = [0.0] * self.n
-        self._started = False
+        phi = tuple(tuple(float(v) for v in row[:m]) for row in E[:m])
+        g_u = tuple(float(v) for v in E[:m, m])  # from u(k-1)
+        g_du = tuple(float(v) / dt_s for v in E[:m, m + 1])  # from (u(k) - u(k-1)) / dt
+        return phi, g_u, g_du
 
     def reset(self, value: Sequence[float] | None = None) -> None:
         """Rest at ``value`` (zero derivatives); None: start at the next sample."""

@@ -144,6 +144,12 @@ from .types import ActuatorCommand, FlatReference, FrameMeasurement
 CHANNELS = ("x", "y", "z", "phi", "theta", "psi")
 
 
+# A measured step (from timestamps in integer microseconds) differs from the
+# nominal period only beyond this; a gap longer than _DT_MAX_S (a lost link)
+# is integrated as _DT_MAX_S, not as one huge step.
+_DT_RESOLUTION_S = 1e-6
+_DT_MAX_S = 0.05
+
 class OuterLoop(Protocol):
     """What the runner needs from any frame controller."""
 
@@ -244,6 +250,8 @@ class NominalController:
         self.differentiator = make_differentiator(d.kind, 2, self.dt, d.lipschitz_constant, d.bandwidth_rad_s,
                                                   d.filter_order)
         self._track_filtered = d.kind == "filtered"
+        self._dt_used = self.dt  # the differentiator's current step
+        self._t_prev: float | None = None
         self.cmd = ActuatorCommand.zeros(self.n_rotors, "speed_loop")
         self._tel: tuple[float, ...] = (0.0,) * len(_TELEMETRY_NAMES)
         self._tel_arr = np.zeros(len(_TELEMETRY_NAMES))
@@ -269,6 +277,7 @@ class NominalController:
         self._last_w = [self._hover_w] * self.n_rotors
         self._tel = (0.0,) * len(_TELEMETRY_NAMES)
         self.phi_d_rad = self.theta_d_rad = 0.0
+        self._t_prev = None
 
     def telemetry_names(self) -> tuple[str, ...]:
         return _TELEMETRY_NAMES
@@ -292,8 +301,11 @@ class NominalController:
     def step(self, meas: FrameMeasurement, ref: FlatReference, t_s: float) -> ActuatorCommand:
         """One controller tick: measurement and reference at t_s -> actuator command.
 
-        The law assumes the fixed period 1/rate_hz (the simulator's integer
-        clock guarantees it); t_s is recorded only. Measured cost per call
+        The step is the interval since the previous call's t_s (the
+        measurement's own timestamps: over MAVLink the autopilot's message
+        cadence, e.g. PX4's 125 Hz ODOMETRY, not the rate asked for), and
+        1/rate_hz when that interval is within the 1 us timestamp resolution
+        of it, on the first call and after reset(). Measured cost per call
         (timeit, allocation unsaturated, shared 2-core machine under load ~3):
         nominal ~52 us, robust ~60 us, against ~45 / ~53 us for the paper's
         law alone in the same session (the large-signal additions and the
@@ -301,6 +313,15 @@ class NominalController:
         for the robust law on an idle machine.
         """
         dt = self.dt
+        tp = self._t_prev
+        if tp is not None:
+            dm = t_s - tp
+            if dm > 0.0 and abs(dm - dt) > _DT_RESOLUTION_S:
+                dt = dm if dm < _DT_MAX_S else _DT_MAX_S
+        self._t_prev = t_s
+        if dt != self._dt_used:
+            self.differentiator.set_dt(dt)
+            self._dt_used = dt
         self.t_s = t_s
         landed = meas.landed and self._ground_hold
         m, grav, l = self._m, self._g, self._l

@@ -933,9 +933,13 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
     gains = c.px4 if c.name == "px4_pid" else c.outer
     controller = make_outer_loop(c.name, scenario.vehicle, gains, args.rate)
     reference = make_reference(scenario.reference)
+    # Vision fused by EKF2 puts PX4's local frame on the vision frame: the simulator's world (its ODOMETRY
+    # is about the world origin). PX4 still announces a GPS_GLOBAL_ORIGIN from GPS, which must not move it.
+    vision = c.state_source == "ekf2_vision"
     cfg = OffboardConfig(interface=args.interface, control_rate_hz=args.rate, airframe=args.airframe,
-                         duration_s=scenario.duration_s, initial_position_m=tuple(scenario.initial.position_m),
-                         home=scenario.sensors.home,
+                         duration_s=scenario.duration_s,
+                         initial_position_m=(0.0, 0.0, 0.0) if vision else tuple(scenario.initial.position_m),
+                         home=None if vision else scenario.sensors.home,
                          use_rotor_speeds=not args.no_rotor_speeds, land=args.land)
     on_step, close = (None, lambda: None)
     if args.log:

@@ -49,6 +49,7 @@ from typing import Any
 
 import numpy as np
 
+from .core import mavlink2
 from .hil import HilConfig, HilSimulatorCore
 from .transport import TcpServer, UdpEndpoint, open_server, parse_endpoint
 
@@ -228,6 +229,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "non-zero motor command, then wind(t - t_takeoff), the in-process run's phase")
     p.add_argument("--boot-steps", type=int, default=HilConfig.boot_steps, metavar="N",
                    help="steps sent before the first actuator message, then wait (default %(default)s)")
+    p.add_argument("--odometry-as", choices=("mocap", "vision"), default="mocap",
+                   help="ODOMETRY's estimator_type: mocap (PX4 v1.13's EKF2 ignores it; default) or vision "
+                        "(fused by EKF2 when its vision parameters are set: QUADLINK_EKF2_VISION=1)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                    help="override a scenario value (repeatable)")
     p.add_argument("--stats", default=None, metavar="PATH", help="write the run's link statistics as JSON")
@@ -269,7 +273,9 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
         say(f"{args.scenario}: {e.strerror or e}")
         return EXIT_BAD_INPUT
     try:
-        config = HilConfig.for_step(args.step_us, lockstep=not args.free_run, boot_steps=args.boot_steps)
+        estimator = {"mocap": mavlink2.MAV_ESTIMATOR_TYPE_MOCAP, "vision": mavlink2.MAV_ESTIMATOR_TYPE_VISION}
+        config = HilConfig.for_step(args.step_us, lockstep=not args.free_run, boot_steps=args.boot_steps,
+                                    odometry_estimator_type=estimator[args.odometry_as])
     except ValueError as e:
         say(f"--step-us/--boot-steps: {e}")
         return EXIT_BAD_INPUT
@@ -300,7 +306,7 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
     if args.log:
         from bridge.truthlog import TruthLog
 
-        truth_log = TruthLog(args.log, sim)
+        truth_log = TruthLog(args.log, sim, lambda: core.statistics.autopilot_clock_offset_us)
     try:
         result = serve_hil(core, transport, speed=args.speed, duration_us=duration_us,
                            stop=lambda: stop_flag.is_set() or (stop is not None and stop()),
