@@ -3,7 +3,8 @@
 Specification: the companion waits for a PX4 heartbeat, asks for the
 telemetry it needs at its control rate (retrying unanswered commands like
 MAVSDK), never arms before its checks pass (on the ground, pre-arm bit) and
-never forces, streams setpoints for more than 1 s before asking for OFFBOARD,
+never forces, streams setpoints for more than 1 s before asking for OFFBOARD
+and arms in OFFBOARD (PX4 v1.14+ refuses to arm in POSCTL without manual control),
 answers every ODOMETRY with a setpoint that echoes its time (the lockstep
 handshake), sends exactly the controller's motor outputs through the inverse
 of PX4's mixer, stops and reports when the autopilot leaves OFFBOARD or the
@@ -139,12 +140,12 @@ class FakePx4:
         self.configured()
         self.status()
         self.odometry(310)  # > 1.2 s of prestream
-        arm = [c for c in self.commands() if c.command == m.MAV_CMD_COMPONENT_ARM_DISARM]
-        assert arm
-        self.armed = True
-        self.ack_all()
-        self.odometry(1)  # the mode request rides on the next setpoint
+        mode = [c for c in self.commands() if c.command == m.MAV_CMD_DO_SET_MODE]
+        assert mode
         self.mode = (6, 0)
+        self.ack_all()
+        self.odometry(1)  # the arm request rides on the next setpoint
+        self.armed = True
         self.ack_all()
         self.heartbeat()
         assert self.comp.phase == "flying"
@@ -221,7 +222,11 @@ def test_never_arms_without_the_checks_and_never_forces():
     assert len(neutral) == 1000 and all(list(s.controls) == [0.0] * 8 for s in neutral)  # zero thrust echoes
     f.status(landed=True, prearm=True)
     f.odometry(300)  # the checks pass at the first of these; the prestream is 1.2 s = 300 steps
-    assert not [c for c in f.commands() if c.command == m.MAV_CMD_COMPONENT_ARM_DISARM]
+    assert not [c for c in f.commands() if c.command in (m.MAV_CMD_COMPONENT_ARM_DISARM, m.MAV_CMD_DO_SET_MODE)]
+    f.odometry(1)
+    assert [c.command for c in f.commands()][-1:] == [m.MAV_CMD_DO_SET_MODE]  # OFFBOARD first, disarmed
+    f.mode = (6, 0)
+    f.ack_all()
     f.odometry(1)
     arm = [c for c in f.commands() if c.command == m.MAV_CMD_COMPONENT_ARM_DISARM]
     assert len(arm) == 1 and arm[0].param1 == 1.0 and arm[0].param2 == 0.0
@@ -233,6 +238,8 @@ def test_a_refused_arm_is_reported_with_the_autopilots_reason_and_not_forced():
     f.status()
     for attempt in range(3):
         f.odometry(320)
+        f.ack_all()  # OFFBOARD accepted
+        f.odometry(1)
         f.feed(m.MAVLink_statustext_message(2, b"Arming denied: not ready", 0, 0))
         f.ack_all(m.MAV_RESULT_TEMPORARILY_REJECTED)
     arms = [c for c in f.commands() if c.command == m.MAV_CMD_COMPONENT_ARM_DISARM]
@@ -242,19 +249,20 @@ def test_a_refused_arm_is_reported_with_the_autopilots_reason_and_not_forced():
 
 
 # ----------------------------------------------------------------------------- flying
-def test_offboard_is_requested_only_after_arming_and_more_than_a_second_of_setpoints():
+def test_offboard_is_requested_after_more_than_a_second_of_setpoints_and_arming_after_offboard():
     f = FakePx4()
     f.configured()
     f.status()
-    f.odometry(310)
-    f.armed = True
-    f.ack_all()  # arm accepted -> mode request, sent with the next setpoint
-    assert not [c for c in f.commands() if c.command == m.MAV_CMD_DO_SET_MODE]
-    f.odometry(1)
+    f.odometry(302)
     mode = [c for c in f.commands() if c.command == m.MAV_CMD_DO_SET_MODE]
-    assert len(mode) == 1 and (mode[0].param2, mode[0].param3) == (6.0, 0.0)
+    assert len(mode) == 1 and (mode[0].param1, mode[0].param2, mode[0].param3) == (1.0, 6.0, 0.0)
+    assert not [c for c in f.commands() if c.command == m.MAV_CMD_COMPONENT_ARM_DISARM]
     stamps = [s.time_usec for s in f.of("SET_ACTUATOR_CONTROL_TARGET")]
     assert stamps[-1] - stamps[0] >= 1_000_000 and max(np.diff(stamps)) < 500_000
+    f.mode = (6, 0)
+    f.ack_all()  # OFFBOARD accepted -> arm request, sent with the next setpoint
+    f.odometry(1)
+    assert [c.command for c in f.commands()][-1] == m.MAV_CMD_COMPONENT_ARM_DISARM
 
 
 def test_every_odometry_is_answered_with_its_time_and_the_controllers_motor_outputs():

@@ -124,7 +124,10 @@ class OffboardConfig:
     interface: Literal["actuators", "rates"] = "actuators"
     control_rate_hz: float = 250.0  # PX4 SITL's 250 Hz: one setpoint per HIL step
     airframe: Literal["quad_x", "quad_w"] = "quad_x"  # the autopilot's mixer (to invert)
-    system_id: int = 1
+    # 0: the autopilot's own system id, as an onboard computer of the same vehicle. PX4 counts an
+    # onboard controller's HEARTBEAT only from its own system, and sends STATUSTEXT only to links
+    # where a GCS or an onboard controller is heard (mavlink_receiver.cpp, STATUSTEXT.hpp)
+    system_id: int = 0
     component_id: int = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
     target_system: int = 0  # 0: the first autopilot heard
     duration_s: float = 10.0  # length of the reference; then land
@@ -138,6 +141,7 @@ class OffboardConfig:
     command_timeout_us: int = 500_000
     command_retries: int = 3
     heartbeat_interval_us: int = 1_000_000
+    heartbeat_vehicle_interval_us: int = 500_000  # also every 0.5 s of vehicle (ODOMETRY) time
     heartbeat_timeout_us: int = 3_000_000
     timesync_interval_us: int = 1_000_000  # TIMESYNC requests: the link's round-trip latency (0: off)
     command_flush_us: int = 100_000  # a queued command waits at most this long for an ODOMETRY to ride on
@@ -259,6 +263,7 @@ class OffboardCompanion:
         self._prearm_ok = False
         self._reset_flight()
         self._last_odom_t: int | None = None
+        self._hb_vehicle_t: int | None = None
 
     # ------------------------------------------------------------------ state
     def _reset_flight(self) -> None:
@@ -304,6 +309,10 @@ class OffboardCompanion:
     def _send(self, msg: Any) -> None:
         self._out.append(self.conn.send(msg))
 
+    def _send_heartbeat(self) -> None:
+        self._send(m.MAVLink_heartbeat_message(m.MAV_TYPE_ONBOARD_CONTROLLER, m.MAV_AUTOPILOT_INVALID, 0, 0,
+                                               m.MAV_STATE_ACTIVE, 3))
+
     def get_timer(self) -> int | None:
         t = self._next_hb_us
         if self._cmd_queue:
@@ -322,8 +331,7 @@ class OffboardCompanion:
         if self._cmd_queue and now_us >= self._cmd_queued_us + cfg.command_flush_us:
             self._flush_commands()  # no ODOMETRY to ride on
         if now_us >= self._next_hb_us:
-            self._send(m.MAVLink_heartbeat_message(m.MAV_TYPE_ONBOARD_CONTROLLER, m.MAV_AUTOPILOT_INVALID, 0, 0,
-                                                   m.MAV_STATE_ACTIVE, 3))
+            self._send_heartbeat()
             self._next_hb_us = max(self._next_hb_us + cfg.heartbeat_interval_us, now_us + 1)
         if self._target is not None and cfg.timesync_interval_us and now_us >= self._next_ts_us:
             self._next_ts_us = now_us + cfg.timesync_interval_us
@@ -393,7 +401,7 @@ class OffboardCompanion:
         self._send_command(command, params, queue=True)
 
     def _on_ack(self, msg: Any, now_us: int) -> None:
-        if msg.target_system not in (0, self.config.system_id):
+        if msg.target_system not in (0, self.conn.system_id):
             return
         c = self._commands.pop(int(msg.command), None)
         if c is None:
@@ -456,6 +464,8 @@ class OffboardCompanion:
             if self.config.target_system not in (0, src[0]):
                 return
             self._target = src
+            if self.config.system_id == 0:
+                self.conn.system_id = self.conn.mav.srcSystem = src[0]
             self._report(now_us, f"autopilot {src[0]}/{src[1]} found (autopilot type {msg.autopilot})")
         elif src != self._target:
             return
@@ -552,6 +562,11 @@ class OffboardCompanion:
             self._on_restart(now_us)
         self._last_odom_t = t
         ok = self._fill_measurement(msg)
+        if self._hb_vehicle_t is None or t - self._hb_vehicle_t >= self.config.heartbeat_vehicle_interval_us:
+            # PX4 times out an onboard controller after 1.5 s of its own clock, which in lockstep runs at
+            # several times the host's: a heartbeat on the host clock alone comes too seldom
+            self._hb_vehicle_t = t
+            self._send_heartbeat()
         ph = self.phase
         if ph in ("link_lost", "aborted", "done", "wait_heartbeat"):
             return  # not streaming
@@ -561,8 +576,10 @@ class OffboardCompanion:
             st.flights += 1
             self._report(now_us, "checks passed: streaming setpoints before switching")
         if self.phase == "prestream" and t - self._prestream_t0 >= int(self.config.prestream_s * 1e6):
-            self.phase = "arming"
-            self._request_arm(now_us)
+            # OFFBOARD first, then arm in it: PX4 v1.14+ refuses to arm in its default POSCTL without
+            # manual control ("Resolve system health failures"), and every version arms in OFFBOARD
+            self.phase = "offboard"
+            self._request_offboard(now_us)
         if self.phase == "flying":
             if ok:
                 self._control(msg, t, now_us)
@@ -595,8 +612,9 @@ class OffboardCompanion:
 
         def done(result: int | None) -> None:
             if result == m.MAV_RESULT_ACCEPTED:
-                self.phase = "offboard"
-                self._request_offboard(now_us)
+                self.phase = "flying"
+                self._t0_us = None  # set by the next ODOMETRY
+                self._report(now_us, "armed in OFFBOARD: flying the reference")
                 return
             last = self.autopilot_text[-1] if self.autopilot_text else "no reason given"
             self._report(now_us, f"arming refused (result {result}): {last}")
@@ -612,9 +630,9 @@ class OffboardCompanion:
 
         def done(result: int | None) -> None:
             if result == m.MAV_RESULT_ACCEPTED:
-                self.phase = "flying"
-                self._t0_us = None  # set by the next ODOMETRY
-                self._report(now_us, "OFFBOARD accepted: flying the reference")
+                self.phase = "arming"
+                self._report(now_us, "OFFBOARD accepted: arming")
+                self._request_arm(now_us)
                 return
             last = self.autopilot_text[-1] if self.autopilot_text else "no reason given"
             self._report(now_us, f"OFFBOARD refused (result {result}): {last}")
@@ -623,7 +641,7 @@ class OffboardCompanion:
             else:
                 self._request_offboard(now_us)
 
-        base = float(m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | m.MAV_MODE_FLAG_SAFETY_ARMED)
+        base = float(m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED)
         self._command(now_us, m.MAV_CMD_DO_SET_MODE, (base, float(_PX4_MAIN_OFFBOARD), 0.0), done)
 
     # ------------------------------------------------------------------ control
