@@ -158,7 +158,8 @@ def test_only_heartbeats_go_out_until_a_px4_autopilot_is_heard():
     f.tick(3_500_000)
     assert {x.get_type() for x in f.log} == {"HEARTBEAT"}
     hb = f.of("HEARTBEAT")[0]
-    assert (hb.type, hb.autopilot) == (m.MAV_TYPE_ONBOARD_CONTROLLER, m.MAV_AUTOPILOT_INVALID)
+    # a GCS-type heartbeat, as MAVSDK's: PX4 sends STATUSTEXT only where a GCS is heard
+    assert (hb.type, hb.autopilot) == (m.MAV_TYPE_GCS, m.MAV_AUTOPILOT_INVALID)
     f.feed(m.MAVLink_heartbeat_message(m.MAV_TYPE_GCS, m.MAV_AUTOPILOT_INVALID, 0, 0, 4, 3),
            MavlinkConnection(255, 190))
     f.feed(m.MAVLink_heartbeat_message(0, m.MAV_AUTOPILOT_INVALID, 0, 0, 4, 3), f.sim)  # the simulator

@@ -142,6 +142,10 @@ class OffboardConfig:
     command_retries: int = 3
     heartbeat_interval_us: int = 1_000_000
     heartbeat_vehicle_interval_us: int = 500_000  # also every 0.5 s of vehicle (ODOMETRY) time
+    # PX4 v1.13.3 and v1.15.2 send STATUSTEXT (the reasons for a refusal) only on links where a GCS
+    # heartbeat is heard (STATUSTEXT.hpp: is_gcs_connected): so MAVSDK, whose default component type
+    # is a ground station, gets them and an onboard controller does not. Headless, NAV_DLL_ACT = 0.
+    heartbeat_as_gcs: bool = True
     heartbeat_timeout_us: int = 3_000_000
     timesync_interval_us: int = 1_000_000  # TIMESYNC requests: the link's round-trip latency (0: off)
     command_flush_us: int = 100_000  # a queued command waits at most this long for an ODOMETRY to ride on
@@ -310,8 +314,8 @@ class OffboardCompanion:
         self._out.append(self.conn.send(msg))
 
     def _send_heartbeat(self) -> None:
-        self._send(m.MAVLink_heartbeat_message(m.MAV_TYPE_ONBOARD_CONTROLLER, m.MAV_AUTOPILOT_INVALID, 0, 0,
-                                               m.MAV_STATE_ACTIVE, 3))
+        kind = m.MAV_TYPE_GCS if self.config.heartbeat_as_gcs else m.MAV_TYPE_ONBOARD_CONTROLLER
+        self._send(m.MAVLink_heartbeat_message(kind, m.MAV_AUTOPILOT_INVALID, 0, 0, m.MAV_STATE_ACTIVE, 3))
 
     def get_timer(self) -> int | None:
         t = self._next_hb_us
@@ -454,7 +458,9 @@ class OffboardCompanion:
                 st.rtt_max_us = max(st.rtt_max_us, rtt)
         elif mid == m.MAVLINK_MSG_ID_STATUSTEXT:
             text = msg.text if isinstance(msg.text, str) else msg.text.decode("ascii", "replace")
-            self.autopilot_text.append(text.rstrip("\x00"))
+            text = text.rstrip("\x00")
+            self.autopilot_text.append(text)
+            self._report(now_us, f"autopilot says: {text}")
 
     def _on_heartbeat(self, msg: Any, now_us: int) -> None:
         if msg.autopilot == m.MAV_AUTOPILOT_INVALID or msg.type in (m.MAV_TYPE_GCS, m.MAV_TYPE_ONBOARD_CONTROLLER):
