@@ -53,6 +53,9 @@ def _parser() -> argparse.ArgumentParser:
                      help="px4 mode: PX4 v1.15 (lockstep; rates interface only)")
     run.add_argument("--px4-instance", type=int, default=None, metavar="N",
                      help="px4 mode: PX4 instance (ports 4560+N, 14540+N); default a free one, or 0 when attaching")
+    run.add_argument("--sim-speed", type=float, default=1.0, metavar="X",
+                     help="px4 mode, lockstep: simulated time per wall time (default 1; 0 = as fast as PX4 goes, "
+                          "which makes the companion's latency X times longer in vehicle time)")
     run.add_argument("--mixer", choices=("quad_x", "quad_w"), default="quad_x",
                      help="px4 mode, actuators interface: the mixer of the attached PX4's airframe "
                           "(quad_x: quadlink's airframe; quad_w: PX4's iris)")
@@ -130,7 +133,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 return EXIT_BAD_INPUT
             res = run_px4(scenario, args.out, progress=prog, interface=interface, free_run=args.free_run,
                           launcher=launcher, version="v1.15" if args.px4_v115 else "v1.13",
-                          instance=args.px4_instance, mixer=args.mixer)
+                          instance=args.px4_instance, mixer=args.mixer, speed=args.sim_speed)
         else:
             res = run_inprocess(scenario, args.out, progress=prog)
         _print_result(res.summary, res.out_dir)

@@ -144,7 +144,7 @@ def run_px4(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, *
             progress: bool | None = None, write_report: bool = True, wall_timeout_s: float | None = None,
             control_rate_hz: float = 1e6 / PX4_STEP_US, interface: str = "rates", free_run: bool = False,
             launcher: str | os.PathLike[str] | None = None, version: str = "v1.13", instance: int | None = None,
-            mixer: str = "quad_x") -> RunResult:
+            mixer: str = "quad_x", speed: float = 1.0) -> RunResult:
     """Simulator + companion against PX4 SITL: started here from ``launcher``, or already running.
 
     With a ``launcher`` (``bridge.px4_sitl``) PX4 runs in ``out/px4`` on
@@ -158,6 +158,12 @@ def run_px4(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, *
     estimate, with the simulator's ODOMETRY fused as vision when the
     scenario's ``controller.state_source`` is ``ekf2_vision``. The HIL step
     is PX4's 4000 us; the wind starts at the first armed motor command.
+
+    ``speed``: simulated time per wall time in lockstep (0: as fast as PX4
+    answers). PX4's lockstep does not wait for the companion, so the
+    companion's latency counts in vehicle time multiplied by the speed: at
+    ~2x under load the v1.15 run was seen to oscillate (64 deg of tilt), at
+    1x it flies as on hardware (docs/px4.md).
     """
     from .px4_sitl import Px4Process
 
@@ -171,7 +177,7 @@ def run_px4(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, *
         from .px4_sitl import Px4Ports
 
         ports = Px4Ports(0 if instance is None else int(instance))
-    sim_args = ["--speed", "1", "--free-run"] if free_run else ["--speed", "0"]
+    sim_args = ["--speed", "1", "--free-run"] if free_run else ["--speed", f"{speed:g}"]
     sim_args += ["--step-us", str(PX4_STEP_US), "--wind-clock", "takeoff",
                  "--odometry-as", "vision" if vision else "mocap"]
     return _run_chain(scenario, out, "px4", f"tcp://127.0.0.1:{ports.hil_tcp}",
@@ -181,6 +187,7 @@ def run_px4(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, *
                       wall_timeout_s=wall_timeout_s, control_rate_hz=control_rate_hz, step_us=PX4_STEP_US,
                       px4=px4, extra={"px4": {"version": version, "lockstep": not free_run,
                                               "instance": ports.instance, "started_by_quadlink": px4 is not None,
+                                              "sim_speed": 1.0 if free_run else speed,
                                               "state_source": scenario.controller.state_source}})
 
 

@@ -40,6 +40,22 @@ def airframe_file(version: Px4Version) -> Path:
     return AIRFRAMES / version / AIRFRAME_NAME
 
 
+def airframe_defaults(version: Px4Version = "v1.13") -> dict[str, float]:
+    """The ``param set-default NAME VALUE`` lines of quadlink's airframe outside its conditional blocks:
+    what PX4 boots with for this vehicle (the mock autopilot takes the same values)."""
+    out: dict[str, float] = {}
+    depth = 0
+    for line in airframe_file(version).read_text(encoding="utf-8").splitlines():
+        words = line.split()
+        if words[:1] == ["if"]:
+            depth += 1
+        elif words[:1] == ["fi"]:
+            depth -= 1
+        elif depth == 0 and words[:2] == ["param", "set-default"] and len(words) >= 4:
+            out[words[2]] = float(words[3])
+    return out
+
+
 def default_launcher() -> str | None:
     """The launcher named by ``QUADLINK_PX4_SITL``, or None."""
     v = os.environ.get(ENV_LAUNCHER, "").strip()

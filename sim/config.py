@@ -88,15 +88,24 @@ class EscConfig:
 
     open_loop: V = u * V_bat (PWM duty). speed_loop: omega_ref = u * omega_max and the
     ESC firmware runs the paper's inner loop (controllers.motor_loop) at rates.esc_hz.
+
+    disarmed: what the ESC does while disarmed (u ignored). freewheel: the bridge is
+    open, no winding current, the rotor coasts down on propeller drag and bearing
+    friction alone (most ESCs' default, e.g. BLHeli with brake-on-stop off). brake: the
+    windings are shorted (0 V; the back-EMF drives a braking current) until the rotor
+    stops, then released. In both the rotor never reverses (sim.motor.disarmed_step).
     """
 
     mode: Literal["open_loop", "speed_loop"] = "speed_loop"
     law: Literal["nominal", "robust"] = "robust"  # speed_loop only
     idle_fraction: float = 0.0  # armed idle output (PX4 sends 0 at zero thrust; idle is the ESC's business)
+    disarmed: Literal["freewheel", "brake"] = "freewheel"  # disarmed output stage: open windings or brake to rest
 
     def __post_init__(self) -> None:
         if not (0.0 <= self.idle_fraction < 1.0):
             raise ParamError("idle_fraction", "a fraction in [0, 1)", self.idle_fraction)
+        if self.disarmed not in ("freewheel", "brake"):
+            raise ParamError("disarmed", "one of freewheel, brake", self.disarmed)
 
 
 @dataclass(frozen=True)

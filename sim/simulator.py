@@ -28,8 +28,9 @@ from .config import InitialState, SimConfig
 from .dynamics import rigid_body_derivative, rigid_body_rk4
 from .frames import euler_to_quat, quat_to_euler, quat_to_rotation
 from .geometry import rotor_layout
-from .motor import (F_CURRENT_LIMITED, F_VOLTAGE_CLIPPED, M_CURRENT, M_SPEED, M_SUM_W, M_SUM_W2, M_VOLTAGE,
-                    compiled_esc_tick, esc_tick_params, motor_constants, motor_rk4)
+from .motor import (DISARMED_OUTPUT, ESC_BRAKE, F_CURRENT_LIMITED, F_VOLTAGE_CLIPPED, M_CURRENT, M_SPEED,
+                    M_SUM_W, M_SUM_W2, M_VOLTAGE, compiled_esc_tick, disarmed_step, esc_tick_params,
+                    motor_constants, motor_rk4)
 from .params import VehicleParams
 
 
@@ -136,6 +137,8 @@ class Simulator:
         self._dt_esc = self._esc_us * 1e-6
         self._speed_loop = config.esc.mode == "speed_loop"
         self._idle = config.esc.idle_fraction
+        self._disarmed_output = DISARMED_OUTPUT[config.esc.disarmed]
+        self._brake = self._disarmed_output == ESC_BRAKE
         self._cos_max_tilt = math.cos(math.radians(config.ground.max_tilt_deg))
         self.truth = Truth(
             rotor_speed_rad_s=_vec(self.n), motor_current_A=_vec(self.n), motor_voltage_V=_vec(self.n),
@@ -188,7 +191,12 @@ class Simulator:
         return self._phys_us
 
     def set_actuators(self, u: np.ndarray | list[float], armed: bool = True) -> None:
-        """ESC inputs, each clamped to [0, 1] (NaN -> 0); disarmed ESCs output 0 V."""
+        """ESC inputs, each clamped to [0, 1] (NaN -> 0).
+
+        Disarmed ESCs ignore ``u`` and drive nothing: the motors freewheel (open windings)
+        or are braked to a stop, as ``config.esc.disarmed`` says (sim.motor.disarmed_step);
+        a rotor never reverses while disarmed.
+        """
         if len(u) != self.n:
             raise ValueError(f"expected {self.n} actuator values, got {len(u)}")
         idle = self._idle if armed else 0.0
@@ -254,7 +262,10 @@ class Simulator:
             F = np.zeros((2, n), dtype=np.bool_)
             prm = esc_tick_params(self.plant.motor, self._kt, self._dt_esc, self._V_oc, self._R_int)
             # Fixed views, so the per-tick calls pass the same objects (no slicing per tick).
-            fast = (fn, compiled_esc_tick(), M, F, prm, np.zeros(2), np.zeros(n), M[M_CURRENT], M[M_SPEED])
+            prm_off = esc_tick_params(self.plant.motor, self._kt, self._dt_esc, self._V_oc, self._R_int,
+                                      self._disarmed_output)
+            fast = (fn, compiled_esc_tick(), M, F, prm, np.zeros(2), np.zeros(n), M[M_CURRENT], M[M_SPEED],
+                    prm_off)
         self._esc_fast = fast
         return fast
 
@@ -267,7 +278,7 @@ class Simulator:
         controllers) as an argument of a cached kernel (recompiled every
         process, and slow to dispatch), and sim does not import controllers.
         """
-        law_fn, tick, M, F, prm, bat, V_cmd, i_row, w_row = fast
+        law_fn, tick, M, F, prm, bat, V_cmd, i_row, w_row, prm_off = fast
         M[M_CURRENT] = self._i
         M[M_SPEED] = self._w
         M[M_SUM_W2:M_SUM_W + 1] = 0.0
@@ -282,9 +293,9 @@ class Simulator:
                 law_fn(wr, w_row, i_row, vbat, dt, V_cmd)
                 vbat = tick(V_cmd, M, F, prm, bat)
         else:
-            V_cmd[:] = 0.0  # disarmed ESCs output 0 V and do not run the law
+            V_cmd[:] = 0.0  # disarmed ESCs do not run the law; prm_off: freewheel or brake
             for _ in range(self._n_sub):
-                tick(V_cmd, M, F, prm, bat)
+                tick(V_cmd, M, F, prm_off, bat)
         self._i[:] = i_row.tolist()
         self._w[:] = w_row.tolist()
         self._V[:] = M[M_VOLTAGE].tolist()
@@ -305,23 +316,28 @@ class Simulator:
         sum_w = [0.0] * n
         p_bat = 0.0
         R_ohm, Kb, imax = self._R, self._Kb, self._imax
+        armed, brake = self._armed, self._brake
         for _ in range(self._n_sub):
-            V = self._esc_voltages()
+            V = self._esc_voltages() if armed else None
             vbat = self._v_bat
             p_bat = 0.0
             for k in range(n):
-                v = V[k]
-                vs = False
-                if v > vbat:
-                    v, vs = vbat, True
-                elif v < 0.0:
-                    v, vs = 0.0, True
                 ik, wk = i[k], w[k]
-                # ESC current limit: do not let the winding current grow past the limit.
-                cs = False
-                if ik >= imax and v > R_ohm * ik + Kb * wk:
-                    v, cs = R_ohm * ik + Kb * wk, True
-                i_new, w_new = motor_rk4(ik, wk, v, dt, c)
+                if armed:
+                    v = V[k]
+                    vs = False
+                    if v > vbat:
+                        v, vs = vbat, True
+                    elif v < 0.0:
+                        v, vs = 0.0, True
+                    # ESC current limit: do not let the winding current grow past the limit.
+                    cs = False
+                    if ik >= imax and v > R_ohm * ik + Kb * wk:
+                        v, cs = R_ohm * ik + Kb * wk, True
+                    i_new, w_new = motor_rk4(ik, wk, v, dt, c)
+                else:  # open windings or braked to rest: no applied voltage, never reverses
+                    v, vs, cs = 0.0, False, False
+                    i_new, w_new = disarmed_step(ik, wk, dt, c, brake)
                 sum_w2[k] += 0.5 * (wk * abs(wk) + w_new * abs(w_new))
                 sum_w[k] += 0.5 * (wk + w_new)
                 i[k], w[k] = i_new, w_new

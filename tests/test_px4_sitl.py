@@ -1,0 +1,171 @@
+"""Against the real PX4 SITL (v1.13.3 lockstep and nolockstep, v1.15.2), when ``QUADLINK_PX4_SITL`` names a launcher.
+
+Specification:
+- every ``quadlink run ... --mode px4`` command of the README works as pasted
+  and flies the paper's Section 5.3 scenario through PX4 to its targets
+  (rates path: final error < 5 cm on v1.13 and v1.15; actuators path: final
+  < 2 cm, RMS against the shaped reference < 5 cm);
+- PX4's own AUTO take-off on quadlink's simulator climbs to about 2.5 m and
+  holds it;
+- the mock autopilot and PX4 fly the same scenario on the same path within
+  30 % of each other's RMS error.
+(The MAVSDK client test against PX4 is in test_mavsdk_client.py.)
+
+Each test runs its own PX4 instance (its own ports) and stops it by PID.
+Without the launcher every test here skips, and says why.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+LAUNCHER = os.environ.get("QUADLINK_PX4_SITL", "")
+needs_px4 = pytest.mark.skipif(not (LAUNCHER and os.access(LAUNCHER, os.X_OK)),
+                               reason="QUADLINK_PX4_SITL does not name a PX4 SITL launcher (.ci/run sets it)")
+RUN_TIMEOUT_S = 240
+
+
+def readme_px4_commands() -> list[str]:
+    """The ``quadlink run ... --mode px4`` command lines of the README, as written."""
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    return [m.group(1).strip() for m in re.finditer(r"^ {4}(quadlink run [^\n]*--mode px4[^\n]*)$", text, re.M)]
+
+
+def _run(cmd: str, out: Path, instance: int) -> tuple[int, dict, str]:
+    argv = shlex.split(cmd)
+    assert argv[:2] == ["quadlink", "run"]
+    full = [sys.executable, "-m", "bridge.cli", *argv[1:], "--out", str(out), "--no-progress",
+            "--px4-instance", str(instance)]
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    p = subprocess.run(full, cwd=ROOT, env=env, capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
+    try:
+        summary = json.loads((out / "summary.json").read_text())
+    except (OSError, ValueError):
+        summary = {}
+    return p.returncode, summary, p.stdout + p.stderr
+
+
+_RESULTS: dict[str, dict] = {}
+
+
+def test_the_readme_gives_every_px4_path() -> None:
+    cmds = readme_px4_commands()
+    assert any("--free-run" in c for c in cmds), cmds  # v1.13 nolockstep, actuators
+    assert any("--v1.15" in c for c in cmds), cmds
+    assert any("--free-run" not in c and "--v1.15" not in c for c in cmds), cmds  # v1.13 lockstep, rates
+
+
+@needs_px4
+@pytest.mark.parametrize("k", range(len(readme_px4_commands())), ids=lambda k: readme_px4_commands()[k])
+def test_each_readme_px4_command_flies_section_5_3_through_px4(k: int, tmp_path: Path) -> None:
+    cmd = readme_px4_commands()[k]
+    attach = "--attach" in cmd
+    external = None
+    if attach:  # the README's own recipe: PX4 started by hand on quadlink's airframe with vision fusion
+        from bridge.px4_sitl import Px4Process
+
+        external = Px4Process(LAUNCHER, tmp_path / "by-hand", instance=1 + k, vision=True)
+        external.start()
+    try:
+        code, s, output = _run(cmd, tmp_path, instance=1 + k)
+    finally:
+        if external is not None:
+            external.stop()
+    detail = f"{cmd}\n{output[-2000:]}\n{(tmp_path / 'offboard.stderr.txt').read_text()[-2000:] if (tmp_path / 'offboard.stderr.txt').exists() else ''}"
+    assert s.get("status") == "completed" and not s.get("crashed"), detail
+    if not attach:
+        assert (tmp_path / "px4.out").stat().st_size > 0 and (tmp_path / "px4.ulg").exists(), detail
+    fe, rms = s["final_position_error_m"], s["rms_position_error_m"]
+    actuators = s["interface"] == "actuators"
+    if actuators:
+        assert fe < 0.02 and rms < 0.05, f"final {fe:.4f} m, RMS {rms:.4f} m\n{detail}"
+    else:
+        assert fe < 0.05, f"final {fe:.4f} m\n{detail}"
+    assert code == 0, detail
+    if not attach:
+        _RESULTS[s["interface"] + ("-v1.15" if "--v1.15" in cmd else "")] = s
+    print(f"\n{cmd}: final {fe * 1000:.1f} mm, RMS {rms * 1000:.1f} mm, peak tilt {s['peak_tilt_deg']:.1f} deg, "
+          f"{s['real_time_factor']:.2f}x real time")
+
+
+@needs_px4
+def test_mock_and_px4_agree_on_the_rates_path(tmp_path: Path) -> None:
+    px4 = _RESULTS.get("rates")
+    if px4 is None:
+        code, px4, output = _run("quadlink run scenarios/paper_px4.yaml --mode px4", tmp_path / "px4", instance=5)
+        assert px4.get("status") == "completed", output[-2000:]
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    p = subprocess.run([sys.executable, "-m", "bridge.cli", "run", "scenarios/paper_px4.yaml", "--mode", "mock",
+                        "--interface", "rates", "--out", str(tmp_path / "mock"), "--no-progress"],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=RUN_TIMEOUT_S)
+    mock = json.loads((tmp_path / "mock" / "summary.json").read_text())
+    a, b = mock["rms_position_error_m"], px4["rms_position_error_m"]
+    print(f"\nrates path, paper_px4: RMS error mock {a * 1000:.1f} mm, PX4 v1.13 {b * 1000:.1f} mm "
+          f"({100 * (a - b) / b:+.0f} %)")
+    assert mock["status"] == "completed", p.stdout + p.stderr
+    assert abs(a - b) <= 0.3 * b, f"mock {a:.4f} m against PX4 {b:.4f} m"
+
+
+@needs_px4
+def test_px4s_own_takeoff_on_quadlinks_simulator_climbs_to_2_5_m_and_holds(tmp_path: Path) -> None:
+    from pymavlink import mavutil
+
+    from bridge.px4_sitl import Px4Process
+
+    px4 = Px4Process(LAUNCHER, tmp_path, instance=6)
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    truth = tmp_path / "truth.csv"
+    sim = subprocess.Popen([sys.executable, "-m", "bridge.cli", "sim", "scenarios/hover.yaml", "--hil",
+                            f"tcp://127.0.0.1:{px4.ports.hil_tcp}", "--speed", "0", "--step-us", "4000",
+                            "--log", str(truth), "--set", "wind.model=none"],
+                           cwd=ROOT, env=env, stdout=open(tmp_path / "sim.out", "w"), stderr=subprocess.STDOUT)
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{px4.ports.offboard_udp}", source_system=255)
+    z: list[float] = []
+    try:
+        px4.start()
+        assert gcs.wait_heartbeat(timeout=30), "no PX4 heartbeat"
+        import time
+
+        t_end = time.monotonic() + 90
+        phase = "wait"
+        while time.monotonic() < t_end:
+            gcs.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            msg = gcs.recv_match(type=["LOCAL_POSITION_NED", "HEARTBEAT", "COMMAND_ACK"], blocking=True, timeout=0.5)
+            if msg is None:
+                continue
+            if msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == 1:
+                armed = bool(msg.base_mode & 128)
+                if phase == "wait":
+                    gcs.mav.command_long_send(px4.ports.system_id, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
+                    phase = "arming"
+                elif phase == "arming" and armed:
+                    gcs.mav.command_long_send(px4.ports.system_id, 1, 22, 0, 0, 0, 0, float("nan"), float("nan"),
+                                              float("nan"), float("nan"))
+                    phase = "takeoff"
+            elif msg.get_type() == "LOCAL_POSITION_NED" and phase == "takeoff":
+                z.append(-msg.z)
+                if len(z) > 400:
+                    break
+            elif msg.get_type() == "COMMAND_ACK" and msg.command == 400 and msg.result != 0 and phase == "arming":
+                phase = "wait"  # not ready yet: ask again at the next heartbeat
+    finally:
+        gcs.close()
+        px4.stop()
+        sim.terminate()
+        try:
+            sim.wait(10)
+        except subprocess.TimeoutExpired:
+            sim.kill()
+    assert len(z) > 400, f"PX4 did not take off (phase {phase}); {px4.console_text()[-1500:]}"
+    hold = z[-100:]
+    print(f"\nPX4 v1.13 AUTO take-off: local z {min(hold):.3f}..{max(hold):.3f} m over the last 100 samples")
+    assert 2.2 < sum(hold) / len(hold) < 2.8 and max(hold) - min(hold) < 0.2
