@@ -55,9 +55,11 @@ controller:
     theta: {k1: 30.6, k01: 25.0, k2: 60.0, k02: 25.0}
 
 expect:
-  # Issue 7's targets for the actuators path (final < 2 cm, RMS < 5 cm);
-  # the rates path is held to its own 5 cm by the tests.
-  final_position_error_m: {max: 0.02}
-  rms_position_error_m: {max: 0.05}
+  # Within ~2-3x of what PX4 gives (docs/px4.md, "Measured"): final 3-15 mm,
+  # RMS 9-16 mm, peak tilt 9-11 deg on both PX4 paths and in the mock. Issue
+  # 7's targets (actuators: final < 2 cm, RMS < 5 cm; rates: final < 5 cm)
+  # are asserted per path by tests/test_px4_sitl.py.
+  final_position_error_m: {max: 0.03}
+  rms_position_error_m: {max: 0.04}
   peak_tilt_deg: {max: 20.0}
   crashed: {equals: false}
