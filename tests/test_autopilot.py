@@ -376,28 +376,24 @@ def test_disarm_stays_when_the_simulator_pauses_in_lockstep():
 
 
 # ----------------------------------------------------------------------------- modes and offboard
-def test_offboard_is_refused_before_one_second_of_setpoints_above_2hz():
+def test_offboard_is_accepted_at_the_first_setpoint_as_px4_v1_13_does():
+    # measured on PX4 v1.13.3 (docs/px4.md): the COM_OF_LOSS_T hysteresis delays only the loss
     b = ready_bench()
-    for _ in range(45):  # 0.9 s at 50 Hz
-        b.setpoint()
-        b.step(5)
-    assert b.ack(m.MAV_CMD_DO_SET_MODE, 1, 6, 0) == m.MAV_RESULT_TEMPORARILY_REJECTED
+    assert b.ack(m.MAV_CMD_DO_SET_MODE, 1, 6, 0) == m.MAV_RESULT_TEMPORARILY_REJECTED  # no setpoint yet
     assert b.ap.mode == "HOLD"
-    for _ in range(10):
-        b.setpoint()
-        b.step(5)
+    b.setpoint()
+    b.step(1)
     assert b.ack(m.MAV_CMD_DO_SET_MODE, 1, 6, 0) == m.MAV_RESULT_ACCEPTED
     assert b.ap.mode == "OFFBOARD"
     b.advance_host(1_000_000)
     assert decode_px4_custom_mode(b.of_type("HEARTBEAT")[-1].custom_mode) == (6, 0)
 
 
-def test_a_stream_slower_than_2hz_never_makes_offboard_available():
+def test_offboard_is_refused_once_the_last_setpoint_is_older_than_com_of_loss_t():
     b = ready_bench()
-    for _ in range(6):  # one setpoint every 0.6 s for 3.6 s
-        b.setpoint()
-        b.step(150)
     b.setpoint()
+    loss_steps = int(b.ap.params.get("COM_OF_LOSS_T") * 250) + 5  # 4 ms steps
+    b.step(loss_steps)
     assert b.ack(m.MAV_CMD_DO_SET_MODE, 1, 6, 0) == m.MAV_RESULT_TEMPORARILY_REJECTED
 
 

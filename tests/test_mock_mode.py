@@ -157,3 +157,26 @@ def test_a_run_that_fails_still_stops_all_three_programs(runs):
     assert "offboard" in res.summary["error"]  # the companion gave up (its --timeout) and said so
     assert time.monotonic() - t0 < 30
     assert _alive_with(str(out)) == []
+
+
+def test_a_shifted_autopilot_clock_joins_to_the_same_log(runs, tmp_path):
+    """PX4 without lockstep stamps its host clock (~1,600 s): the join uses the offset measured on the HIL
+    link, so shifting the autopilot's clock by 1,600 s leaves the joined log, and so every metric, unchanged."""
+    from bridge.logging import LogWriter
+    from bridge.mock_run import _join_logs
+
+    src, shift = runs["mock"].out_dir, 1_600_000_000
+    truth, comp = read_log(src / "sim_truth.csv"), read_log(src / "offboard.csv")
+    assert np.nanmax(np.abs(truth["autopilot_clock_offset_us"])) == 0  # lockstep: the same clock
+    truth["autopilot_clock_offset_us"] = np.full_like(truth["time_usec"], shift)
+    comp["time_usec"] = comp["time_usec"] + shift
+    for name, data in (("sim_truth.csv", truth), ("offboard.csv", comp)):
+        w = LogWriter(tmp_path / name, list(data))
+        for row in np.column_stack(list(data.values())):
+            w.write_row(row)
+        w.close()
+    _join_logs(runs["scenario"], tmp_path, 1000.0)
+    a, b = read_log(src / "log.csv"), read_log(tmp_path / "log.csv")
+    assert len(a["t_s"]) == len(b["t_s"]) > 0
+    for k in ("x_m", "ex_m", "ey_m", "ez_m", "phi_rad", "omega_1_rad_s"):
+        assert np.array_equal(a[k], b[k], equal_nan=True), k

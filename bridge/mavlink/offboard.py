@@ -187,14 +187,24 @@ class OffboardStatistics:
     rtt_count: int = 0  # TIMESYNC round trips measured (host clock)
     rtt_total_us: int = 0
     rtt_max_us: int = 0
+    odometry_first_us: int = -1  # vehicle time of the first and last ODOMETRY: the rate the autopilot gives
+    odometry_last_us: int = -1
+    odometry_interval_max_us: int = 0
 
     @property
     def rtt_mean_us(self) -> float:
         return self.rtt_total_us / self.rtt_count if self.rtt_count else float("nan")
 
+    @property
+    def odometry_rate_hz(self) -> float:
+        """ODOMETRY messages per second of vehicle time, as received (PX4: 125 Hz in lockstep)."""
+        span = self.odometry_last_us - self.odometry_first_us
+        return (self.odometry_in - 1) * 1e6 / span if span > 0 and self.odometry_in > 1 else float("nan")
+
     def as_dict(self) -> dict[str, float]:
         d: dict[str, float] = {k: getattr(self, k) for k in self.__slots__}  # type: ignore[attr-defined]
         d["rtt_mean_us"] = self.rtt_mean_us
+        d["odometry_rate_hz"] = self.odometry_rate_hz
         return d
 
 
@@ -563,6 +573,11 @@ class OffboardCompanion:
         st = self.statistics
         st.odometry_in += 1
         t = int(msg.time_usec)
+        if st.odometry_first_us < 0:
+            st.odometry_first_us = t
+        elif st.odometry_last_us >= 0 and t > st.odometry_last_us:
+            st.odometry_interval_max_us = max(st.odometry_interval_max_us, t - st.odometry_last_us)
+        st.odometry_last_us = t
         if self._last_odom_t is not None and t < self._last_odom_t - 1_000_000:
             self._report(now_us, "autopilot clock jumped back: restarted")
             self._on_restart(now_us)
@@ -989,7 +1004,8 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
     st = core.statistics
     say(f"{phase}: {core.result or ''}; {st.control_steps} control steps, {st.setpoints_sent} setpoints, "
         f"{st.unreproducible} outside PX4's mixer range, {st.saturated_steps} saturated; "
-        f"round trip {st.rtt_mean_us / 1000:.2f} ms mean ({st.rtt_count} TIMESYNC)")
+        f"round trip {st.rtt_mean_us / 1000:.2f} ms mean ({st.rtt_count} TIMESYNC); ODOMETRY asked at "
+        f"{args.rate:g} Hz, got {st.odometry_rate_hz:.1f} Hz (longest gap {st.odometry_interval_max_us / 1000:.1f} ms)")
     if args.stats:
         import json
         from pathlib import Path
