@@ -565,3 +565,31 @@ def test_set_actuator_control_target_golden_bytes():
     payload = struct.pack("<Q8fBBB", 123456, 0.1, -0.2, 0.3, 0.5, 0, 0, 0, 0, 0, 1, 1)
     header = bytes([0xFD, len(payload), 0, 0, seq, 1, 191, 139, 0, 0])
     assert frame == header + payload + struct.pack("<H", crc_x25(header[1:] + payload, 168))
+
+
+def test_a_link_lost_in_flight_never_restarts_the_sequence_and_hands_the_vehicle_to_the_autopilot():
+    f = FakePx4()
+    f.flying()
+    f.tick(3_100_000)  # nothing from the autopilot for longer than the 3 s link timeout
+    assert f.comp.phase == "link_lost"
+    start = len(f.log)
+    f.mode = (4, 3)  # PX4's failsafe took it to HOLD meanwhile; still armed
+    f.heartbeat()
+    f.odometry(50)
+    assert f.comp.phase == "handed_over" and f.comp.statistics.restarts == 0
+    assert f.of("SET_ACTUATOR_CONTROL_TARGET", start) == []  # no neutral (zero-thrust) setpoints into the air
+    assert not [c for c in f.commands(start) if c.command in (m.MAV_CMD_COMPONENT_ARM_DISARM,
+                                                               m.MAV_CMD_DO_SET_MODE)]
+    assert [c.command for c in f.commands(start)] == [m.MAV_CMD_NAV_LAND]
+    f.armed = False
+    f.heartbeat()
+    assert f.comp.phase == "done" and "link loss" in f.comp.result
+
+
+def test_any_autopilot_message_keeps_the_link_alive_not_heartbeats_alone():
+    f = FakePx4(duration_s=10.0)
+    f.flying()
+    for _ in range(10):  # 4 s of ODOMETRY with no heartbeat at all
+        f.odometry(100)
+        f.tick(1)
+    assert f.comp.phase == "flying" and f.comp.statistics.link_losses == 0

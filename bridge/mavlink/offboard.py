@@ -433,6 +433,8 @@ class OffboardCompanion:
             return
         if self._target is None or (msg.get_srcSystem(), msg.get_srcComponent()) != self._target:
             return
+        if self._hb_last_us is not None and self.phase != "link_lost":
+            self._hb_last_us = now_us  # the link lives on any of the autopilot's messages, not heartbeats alone
         if mid == m.MAVLINK_MSG_ID_ODOMETRY:
             self._on_odometry(msg, now_us)
         elif mid == m.MAVLINK_MSG_ID_COMMAND_ACK:
@@ -491,6 +493,11 @@ class OffboardCompanion:
         self._ap_custom_mode = int(msg.custom_mode)
         if self.phase == "landing" and not self._ap_armed:
             self._disarm_seen = True
+        if self.phase == "handed_over" and not self._ap_armed:
+            self.phase = "done"
+            self.result = "landed by the autopilot after a link loss"
+            self._report(now_us, "the autopilot landed and disarmed the vehicle after the link loss")
+            return
         if self.phase == "wait_heartbeat":
             self._configure(now_us)
             return
@@ -589,7 +596,7 @@ class OffboardCompanion:
             self._hb_vehicle_t = t
             self._send_heartbeat()
         ph = self.phase
-        if ph in ("link_lost", "aborted", "done", "wait_heartbeat"):
+        if ph in ("link_lost", "aborted", "done", "wait_heartbeat", "handed_over"):
             return  # not streaming
         if ph == "wait_ready" and ok and self._ready() is None:
             self.phase = "prestream"
@@ -614,8 +621,22 @@ class OffboardCompanion:
         self._send_neutral(t)
 
     def _on_restart(self, now_us: int) -> None:
-        """The autopilot came back (or restarted): ask for telemetry again and, if allowed, fly again."""
+        """The autopilot came back (or restarted): ask for telemetry again and, if allowed, fly again.
+
+        Never while the vehicle is armed: its failsafe (COM_OF_LOSS_T, then COM_OBL_ACT) has it, and a
+        companion that started over would stream neutral, zero-thrust setpoints into a flying vehicle.
+        The vehicle is handed to the autopilot, asked to land, and the run ends when it has disarmed.
+        """
         st = self.statistics
+        if self._ap_armed and st.flights > 0:
+            self._commands.clear()
+            self.phase = "handed_over"
+            self._report(now_us, "autopilot heard again with the vehicle armed: not restarting; it is the "
+                                 "autopilot's (failsafe) and is asked to land")
+            self._command(now_us, m.MAV_CMD_NAV_LAND, (0.0, 0.0, 0.0, float("nan"), float("nan"), float("nan"),
+                                                       float("nan")), lambda r: None)
+            self._flush_commands()
+            return
         st.restarts += 1
         self._commands.clear()
         self._landed_state = None
