@@ -56,6 +56,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -64,7 +65,7 @@ import numpy as np
 import yaml
 
 from .logging import LogWriter, read_log, standard_columns
-from .px4_sitl import Px4LaunchError
+from .px4_sitl import Px4LaunchError, die_with_parent
 from .runner import Progress, RunResult, _write_report, default_out_dir, summarize
 from .scenario import Scenario, scenario_to_dict
 
@@ -83,7 +84,7 @@ def _start(name: str, args: list[str], out: Path) -> subprocess.Popen:
     env["PYTHONPATH"] = os.pathsep.join([str(_ROOT)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
     with open(out / f"{name}.stderr.txt", "w", encoding="utf-8") as err:  # the child keeps its own copy
         return subprocess.Popen([sys.executable, "-m", "bridge.cli", *args], stdout=err, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, cwd=os.getcwd(), env=env)
+                                stdin=subprocess.DEVNULL, cwd=os.getcwd(), env=env, preexec_fn=die_with_parent)
 
 
 def _stop(p: subprocess.Popen, wait_s: float = 5.0, grace_s: float = 0.0) -> int | None:
@@ -206,6 +207,16 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
     bar = Progress(scenario.duration_s, f"{scenario.name}/{scenario.controller.name} ({mode})", progress)
     wall0 = time.perf_counter()
     codes: dict[str, int | None] = {}
+    class _Stopped(Exception):
+        pass
+
+    def _on_signal(signum: int, _frame: Any) -> None:
+        raise _Stopped(signal.Signals(signum).name)
+
+    old_handlers: dict[int, Any] = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGTERM, signal.SIGHUP):  # SIGINT arrives as KeyboardInterrupt
+            old_handlers[sig] = signal.signal(sig, _on_signal)
     try:  # every process started is stopped in the finally, whatever fails
         procs["sim"] = _start("sim", ["sim", str(resolved), "--hil", hil, *sim_args,
                                       "--log", str(out / "sim_truth.csv"), "--stats", str(out / "sim_stats.json")], out)
@@ -242,7 +253,11 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
         status, error = "interrupted", "interrupted by the user (Ctrl-C)"
     except Px4LaunchError as e:
         status, error = "failed", str(e)
+    except _Stopped as e:
+        status, error = "interrupted", f"stopped by {e}"
     finally:
+        for sig, h in old_handlers.items():
+            signal.signal(sig, h)
         # the companion first (it is done or stuck), then the autopilot; the simulator (--exit-on-disconnect)
         # leaves when the autopilot does, writing its log and statistics: it gets a moment for that. PX4
         # goes before the simulator: a lockstep PX4 whose simulator is gone ignores SIGTERM

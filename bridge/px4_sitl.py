@@ -31,6 +31,17 @@ AIRFRAME_NAME = "4901_quadlink_x"
 Px4Version = Literal["v1.13", "v1.15"]
 
 
+def die_with_parent() -> None:
+    """For ``preexec_fn``: the child gets SIGKILL when its parent dies (Linux PR_SET_PDEATHSIG), so no
+    simulator, autopilot or PX4 outlives a ``quadlink run`` killed with -9."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        pass
+
+
 class Px4LaunchError(RuntimeError):
     """PX4 could not be started (no launcher, a launcher that exits at once, no free instance)."""
 
@@ -139,7 +150,8 @@ class Px4Process:
         with open(self.console, "wb") as out:
             # its own session: a Ctrl-C on the terminal reaches quadlink, which stops PX4 by PID
             self.proc = subprocess.Popen(self.command(), stdout=out, stderr=subprocess.STDOUT,
-                                         stdin=subprocess.DEVNULL, env=env, start_new_session=True)
+                                         stdin=subprocess.DEVNULL, env=env, start_new_session=True,
+                                         preexec_fn=die_with_parent)
         time.sleep(0.3)
         if self.proc.poll() is not None:
             raise Px4LaunchError(f"PX4 exited at once (code {self.proc.returncode}); see {self.console}")

@@ -1,4 +1,4 @@
-"""Plots and Markdown reports of runs: the paper's Figures 4-14, report.md, compare.md.
+"""Plots and Markdown reports of runs: the paper's Figures 4-15, report.md, compare.md.
 
 How it works: every figure is drawn on a bare ``matplotlib.figure.Figure`` with
 the Agg canvas (no pyplot, no display, no global backend switch) from the
@@ -20,10 +20,21 @@ when the standard columns are NaN.
 
 Summaries are read nested (``metrics``/``expectations``) or flat as the
 runner's summary.json (metrics at the top level, rows under ``expect``).
+
+Runs through MAVLink (summary ``mode`` "mock" or "px4") get more from their run
+directory (``write_run_extras``, called by ``write_report``): the paper's
+Fig. 15 (Section 5.3, position and tracking error through PX4) for PX4 runs,
+what the companion flew on (``state_source``), its measured position
+(offboard.csv, the autopilot's estimate) against the truth (sim_truth.csv)
+joined on the HIL clock with the error RMS per axis, and PX4's own estimate
+from px4.ulg (pyulog) overlaid. A missing or broken file costs one line of
+the report, never the report.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
 import math
 import os
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -32,6 +43,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 import mpl_toolkits.mplot3d  # noqa: F401  (registers the "3d" projection)
@@ -453,6 +465,344 @@ def write_plots(log: Mapping[str, np.ndarray], out_dir: str | os.PathLike[str],
     return results
 
 
+# ----------------------------------------------------------------------------- runs through MAVLink
+
+# What the companion can fly on through MAVLink (ControllerConfig.state_source, bridge/scenario.py).
+STATE_SOURCES: Mapping[str, str] = {
+    "ekf2_vision": "PX4's EKF2 fusing the simulator's pose as vision",
+    "ekf2": "PX4's EKF2 on GPS/baro/mag",
+    "truth": "the simulator's truth passed on by the mock",
+}
+MAVLINK_MODES = ("mock", "px4")
+RUN_FIGURE_KEYS = ("fig15_px4_position", "fig_estimate_vs_truth")
+ESTIMATE = {"color": "tab:blue", "linewidth": 1.0}  # what the companion measured
+PX4_LOG = {"color": "tab:orange", "linestyle": ":", "linewidth": 1.4}  # PX4's own log of the same estimate
+
+
+def is_mavlink_run(summary: Mapping[str, Any]) -> bool:
+    """The controller flew as a MAVLink companion (``--mode mock`` or ``px4``): it saw an estimate, not the truth."""
+    return summary.get("mode") in MAVLINK_MODES
+
+
+def is_px4_run(summary: Mapping[str, Any]) -> bool:
+    """A run of the paper's Section 5.3 (scenario ``paper_px4*``) or any run through PX4 SITL."""
+    return str(summary.get("scenario") or "").startswith("paper_px4") or summary.get("mode") == "px4"
+
+
+def state_source(summary: Mapping[str, Any], out_dir: str | os.PathLike[str] | None = None) -> tuple[str | None, str]:
+    """(state source, where it was read) of a run: ``summary["px4"]["state_source"]``, else the scenario's.
+
+    The scenario is the resolved ``out_dir/scenario.yaml`` the chain flew, else
+    ``summary["scenario_file"]``; a scenario without the key has the default
+    "truth". (None, why) when neither says.
+    """
+    px4 = summary.get("px4")
+    if isinstance(px4, Mapping) and px4.get("state_source"):
+        return str(px4["state_source"]), "summary.json px4.state_source"
+    candidates = [Path(out_dir) / "scenario.yaml"] if out_dir is not None else []
+    if summary.get("scenario_file"):
+        candidates.append(Path(str(summary["scenario_file"])))
+    for path in candidates:
+        try:
+            doc = yaml.safe_load(path.read_text(encoding="utf-8"))
+        except (OSError, yaml.YAMLError):
+            continue
+        ctl = doc.get("controller") if isinstance(doc, Mapping) else None
+        if isinstance(ctl, Mapping) and ctl.get("state_source"):
+            return str(ctl["state_source"]), f"{path.name} controller.state_source"
+        if isinstance(doc, Mapping):
+            return "truth", f"{path.name} (controller.state_source not set: the default)"
+    return None, "neither summary.json nor the scenario says"
+
+
+def describe_state_source(source: str | None, mode: Any) -> str:
+    """One phrase: what ``source`` means for a run in ``mode``."""
+    if source is None:
+        return "not recorded"
+    if source == "truth" and mode == "px4":  # PX4 has no truth pass-through (ControllerConfig docstring)
+        return "truth requested, which PX4 cannot pass on: taken as ekf2 (EKF2 on GPS/baro/mag)"
+    if source == "ekf2" and mode == "mock":
+        return "the mock's EKF2-like estimate (the truth plus an EKF2-like estimate error)"
+    return STATE_SOURCES.get(source, "unknown source")
+
+
+@dataclass(frozen=True)
+class EstimateComparison:
+    """The companion's measured position against the truth, joined on the HIL clock.
+
+    ``t_s``, ``estimate``, ``truth``: per companion sample its flight time [s],
+    what it measured (offboard.csv, world z up) [m] and the truth at the HIL
+    step of its ``time_usec`` [m], shape (n, 3). ``truth_t_s``/``truth_xyz``:
+    every HIL step of the flight window (for the plot). ``offset_us``: autopilot
+    clock minus simulator clock; ``flight_offset_s``: flight time minus
+    autopilot time (t_s = time_usec * 1e-6 + flight_offset_s). ``rms_m``: RMS
+    of estimate - truth per axis [m].
+    """
+
+    t_s: np.ndarray
+    estimate: np.ndarray
+    truth: np.ndarray
+    truth_t_s: np.ndarray
+    truth_xyz: np.ndarray
+    offset_us: float
+    flight_offset_s: float
+    rms_m: Mapping[str, float]
+
+
+def compare_estimate(comp: Mapping[str, np.ndarray], truth: Mapping[str, np.ndarray]) -> EstimateComparison | str:
+    """Join offboard.csv (``comp``) and sim_truth.csv (``truth``) as ``_join_logs`` does; a reason string if not.
+
+    Truth time = companion ``time_usec`` - the median autopilot clock offset
+    (``bridge.mock_run.clock_offset_us``); each sample takes the last HIL step
+    at or before that time, so the truth here is the truth of log.csv.
+    """
+    from .mock_run import clock_offset_us  # lazy: pulls in the runner, which only MAVLink runs need
+
+    need_c = ("t_s", "time_usec", "x_m", "y_m", "z_m")
+    need_t = ("time_usec", "x_m", "y_m", "z_m")
+    if not _has(comp, *need_c):
+        return "offboard.csv lacks " + ", ".join(c for c in need_c if not _has(comp, c))
+    if not _has(truth, *need_t):
+        return "sim_truth.csv lacks " + ", ".join(c for c in need_t if not _has(truth, c))
+    offset = clock_offset_us(dict(truth))
+    tt = _arr(truth, "time_usec")
+    tc = _arr(comp, "time_usec")
+    t_s = _arr(comp, "t_s")
+    est = np.column_stack([_arr(comp, f"{a}_m") for a in AXES])
+    tru_all = np.column_stack([_arr(truth, f"{a}_m") for a in AXES])
+    j = np.searchsorted(tt, tc - offset, side="right") - 1
+    step = float(np.median(np.diff(tt))) if tt.size > 1 else 0.0
+    ok = (j >= 0) & (tc - offset <= tt[-1] + step) & np.isfinite(t_s) & np.isfinite(est).all(axis=1)
+    if not ok.any():
+        return (f"no companion sample falls in the truth's time range (clock offset {offset:.0f} us): "
+                "the logs do not overlap")
+    j = j[ok]
+    est, t_s, tc = est[ok], t_s[ok], tc[ok]
+    tru = tru_all[j]
+    flight_offset_s = float(np.median(t_s - tc * 1e-6))
+    t_truth = (tt + offset) * 1e-6 + flight_offset_s
+    win = (t_truth >= t_s.min()) & (t_truth <= t_s.max())
+    err = est - tru
+    rms = {a: float(np.sqrt(np.nanmean(err[:, k] ** 2))) for k, a in enumerate(AXES)}
+    return EstimateComparison(t_s, est, tru, t_truth[win], tru_all[win], offset, flight_offset_s, rms)
+
+
+@dataclass(frozen=True)
+class Px4Ulog:
+    """PX4's own log (px4.ulg): its local position estimate and the setpoint it logged.
+
+    ``t_us``: ``vehicle_local_position.timestamp_sample`` (``time_field``;
+    ``timestamp`` when the sample time is not logged), PX4's clock [us], the
+    clock of the companion's ``time_usec`` lockstep or not: PX4's ODOMETRY
+    carries the sample time (in a nolockstep run the companion's samples equal
+    the ulg's at ``timestamp_sample``; ``timestamp``, the publication, lags it
+    by ~1.2 ms there, identical in lockstep); ``position_m``: that
+    estimate in the internal world frame (x = y_ned, y = x_ned, z = -z_ned),
+    shape (n, 3). ``setpoint_topic``: ``vehicle_rates_setpoint`` or
+    ``vehicle_attitude_setpoint`` (None when neither was logged) with its
+    fields in ``setpoint``. ``warning``: what pyulog printed while parsing
+    (e.g. "File corruption detected"), empty when nothing.
+    """
+
+    path: str
+    t_us: np.ndarray
+    time_field: str
+    position_m: np.ndarray
+    setpoint_topic: str | None
+    setpoint: Mapping[str, np.ndarray]
+    warning: str = ""
+
+
+def read_px4_ulog(path: str | os.PathLike[str]) -> Px4Ulog | str:
+    """Read a px4.ulg with pyulog; a one-line reason string when pyulog is missing or the file is unreadable."""
+    try:
+        from pyulog import ULog
+    except ImportError:
+        return "pyulog is not installed (pip install 'pyulog>=1.0,<2')"
+    topics = ["vehicle_local_position", "vehicle_rates_setpoint", "vehicle_attitude_setpoint"]
+    chatter = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(chatter):  # pyulog prints its corruption warnings
+            ulog = ULog(os.fspath(path), topics)
+        data = {d.name: d.data for d in ulog.data_list if d.multi_id == 0}
+        lp = data.get("vehicle_local_position")
+        if lp is None or len(lp.get("timestamp", ())) == 0:
+            return "no vehicle_local_position data in it" + (f" (pyulog: {_one_line(chatter.getvalue())})"
+                                                            if chatter.getvalue().strip() else "")
+        field = "timestamp_sample" if np.any(np.asarray(lp.get("timestamp_sample", ())) > 0) else "timestamp"
+        t = np.asarray(lp[field], dtype=float)
+        ned = [np.asarray(lp[k], dtype=float) for k in ("x", "y", "z")]
+        pos = np.column_stack([ned[1], ned[0], -ned[2]])  # NED -> world x, y horizontal, z up
+        sp_topic = next((k for k in topics[1:] if k in data and len(data[k].get("timestamp", ())) > 0), None)
+        sp = {k: np.asarray(v, dtype=float) for k, v in data[sp_topic].items()} if sp_topic else {}
+    except Exception as exc:  # any parse failure is one line in the report, never a traceback
+        return f"{type(exc).__name__}: {_one_line(str(exc))}"
+    return Px4Ulog(os.fspath(path), t, field, pos, sp_topic, sp, _one_line(chatter.getvalue()))
+
+
+def _one_line(s: str, limit: int = 160) -> str:
+    s = " ".join(s.split())
+    return s if len(s) <= limit else s[: limit - 3] + "..."
+
+
+def _fig15_px4_position(log: Mapping[str, np.ndarray], out: Path, tel: Sequence[str]) -> FigureResult:
+    key, title = "fig15_px4_position", "Fig. 15: position and tracking error through PX4 SITL (paper Fig. 15)"
+    need = [f"{a}_m" for a in AXES] + [f"{a}_ref_m" for a in AXES]
+    if not _has(log, "t_s", *need):
+        return FigureResult(key, title, None, "position/reference columns absent in log.csv")
+    t = _arr(log, "t_s")
+    fig, ax = _new_figure(2, 3, title)
+    for j, a in enumerate(AXES):  # paper Fig. 15: (a-c) x1, y1, z1 (black) and reference (red dash-dot); (d-f) e
+        p, r = _arr(log, f"{a}_m"), _arr(log, f"{a}_ref_m")
+        _plot(ax[0, j], t, p, MEAS, f"{a}1")
+        _plot(ax[0, j], t, r, REF, f"{a}1,ref")
+        _finish(ax[0, j], f"{a} [m]", legend=True)
+        ax[0, j].set_title(f"({'abc'[j]}) position {a}1")
+        e = _arr(log, f"e{a}_m") if _has(log, f"e{a}_m") else p - r
+        _plot(ax[1, j], t, e, MEAS)
+        _finish(ax[1, j], f"e_{a} [m]")
+        ax[1, j].set_title(f"({'def'[j]}) e_{a} = {a}1 - {a}1,ref")
+    return FigureResult(key, title, _save(fig, out, key))
+
+
+def px4_log_error(cmp: EstimateComparison, ulog: Px4Ulog) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(flight time [s], PX4's logged position, it minus the truth), (n, 3) each, over the companion's window.
+
+    PX4's clock is the companion's ``time_usec`` clock (lockstep or not), so
+    the flight time is ``t_us * 1e-6 + flight_offset_s``; the truth is the HIL
+    step at or before it, as for the companion's own samples.
+    """
+    t = ulog.t_us * 1e-6 + cmp.flight_offset_s
+    win = (t >= cmp.t_s.min()) & (t <= cmp.t_s.max())
+    t, pos = t[win], ulog.position_m[win]
+    if not t.size or not cmp.truth_t_s.size:
+        return t[:0], pos[:0], pos[:0]
+    jj = np.clip(np.searchsorted(cmp.truth_t_s, t, side="right") - 1, 0, cmp.truth_t_s.size - 1)
+    return t, pos, pos - cmp.truth_xyz[jj]
+
+
+def _fig_estimate(cmp: EstimateComparison, ulog: Px4Ulog | None, source: str | None, out: Path,
+                  note: str | None = None) -> FigureResult:
+    key = "fig_estimate_vs_truth"
+    title = f"State estimate vs truth: what the companion flew on ({source or 'source not recorded'})"
+    fig, ax = _new_figure(2, 3, title)
+    px4_t, px4_pos, px4_err = px4_log_error(cmp, ulog) if ulog is not None else (None, None, None)
+    for k, a in enumerate(AXES):
+        _plot(ax[0, k], cmp.truth_t_s, cmp.truth_xyz[:, k], MEAS, "truth")
+        _plot(ax[0, k], cmp.t_s, cmp.estimate[:, k], ESTIMATE, "companion's estimate")
+        if px4_t is not None and px4_t.size:
+            _plot(ax[0, k], px4_t, px4_pos[:, k], PX4_LOG, "PX4 log (ulg)")  # type: ignore[index]
+        _finish(ax[0, k], f"{a} [m]", legend=True)
+        ax[0, k].set_title(f"({'abc'[k]}) {a}: estimate and truth")
+        _plot(ax[1, k], cmp.t_s, cmp.estimate[:, k] - cmp.truth[:, k], ESTIMATE,
+              f"companion (RMS {cmp.rms_m[a] * 1e3:.3g} mm)")
+        if px4_t is not None and px4_t.size:
+            _plot(ax[1, k], px4_t, px4_err[:, k], PX4_LOG, "PX4 log (ulg)")  # type: ignore[index]
+        _finish(ax[1, k], f"estimate - truth, {a} [m]", legend=True)
+        ax[1, k].set_title(f"({'def'[k]}) estimate error {a}")
+    return FigureResult(key, title, _save(fig, out, key), note)
+
+
+@dataclass(frozen=True)
+class RunExtras:
+    """What a run directory adds to its report: figures, metric rows and the "State estimate" section lines."""
+
+    figures: tuple[FigureResult, ...]
+    metrics: Mapping[str, float]
+    lines: tuple[str, ...]
+
+
+def _read_csv(path: Path) -> dict[str, np.ndarray] | str:
+    from .logging import read_log
+
+    if not path.exists():
+        return f"{path.name} absent"
+    try:
+        return read_log(path)
+    except (OSError, ValueError) as exc:
+        return f"{path.name} unreadable: {_one_line(str(exc))}"
+
+
+def write_run_extras(out_dir: str | os.PathLike[str], summary: Mapping[str, Any],
+                     log: Mapping[str, np.ndarray] | None = None) -> RunExtras:
+    """The figures and report lines a run directory adds beyond Figures 4-14 (nothing for an in-process run).
+
+    - ``fig15_px4_position`` (paper Fig. 15) from log.csv (or ``log``) when ``is_px4_run``;
+    - for MAVLink runs (``is_mavlink_run``): the state source, and
+      ``fig_estimate_vs_truth`` with the estimate error RMS per axis
+      (``estimate_rms_error_<a>_m``) from offboard.csv and sim_truth.csv, with
+      PX4's logged estimate (px4.ulg, when present and readable) overlaid.
+    Never raises on a missing or broken file: the lines say what was not done.
+    """
+    out = Path(out_dir)
+    figures: list[FigureResult] = []
+    metrics: dict[str, float] = {}
+    lines: list[str] = []
+    if is_px4_run(summary):
+        run_log = log if log is not None else _read_csv(out / "log.csv")
+        if isinstance(run_log, str):
+            figures.append(FigureResult("fig15_px4_position", "Fig. 15: position and tracking error through "
+                                        "PX4 SITL (paper Fig. 15)", None, run_log))
+        else:
+            figures.append(_guarded("fig15_px4_position", lambda: _fig15_px4_position(run_log, out, ())))
+    if not is_mavlink_run(summary):
+        return RunExtras(tuple(figures), metrics, tuple(lines))
+
+    mode = summary.get("mode")
+    source, origin = state_source(summary, out)
+    lines += [f"The companion flew on **{_cell(source or 'n/a')}**: {describe_state_source(source, mode)} "
+              f"(from {origin}).", ""]
+    ulog: Px4Ulog | None = None
+    ulg_path = out / "px4.ulg"
+    if ulg_path.exists():
+        got = read_px4_ulog(ulg_path)
+        if isinstance(got, str):
+            lines += [f"px4.ulg could not be read: {_cell(got)}.", ""]
+        else:
+            ulog = got
+            sp = (f", {got.setpoint_topic} {len(got.setpoint.get('timestamp', ()))} samples"
+                  if got.setpoint_topic else ", no rates/attitude setpoint logged")
+            warn = f" (pyulog: {_cell(got.warning)})" if got.warning else ""
+            lines += [f"px4.ulg was read: vehicle_local_position {got.t_us.size} samples (PX4's estimate, "
+                      f"NED turned to the z-up world, on its {got.time_field}){sp}{warn}.", ""]
+    elif mode == "px4":
+        lines += ["px4.ulg: not in the run directory (PX4's own log not read).", ""]
+
+    comp = _read_csv(out / "offboard.csv")
+    truth = _read_csv(out / "sim_truth.csv")
+    title = "State estimate vs truth"
+    cmp = compare_estimate(comp, truth) if not isinstance(comp, str) and not isinstance(truth, str) else (
+        "; ".join(s for s in (comp, truth) if isinstance(s, str)))
+    if isinstance(cmp, str):
+        lines += [f"Estimate vs truth not computed: {_cell(cmp)}.", ""]
+        figures.append(FigureResult("fig_estimate_vs_truth", title, None, cmp))
+        return RunExtras(tuple(figures), metrics, tuple(lines))
+    for a in AXES:
+        metrics[f"estimate_rms_error_{a}_m"] = cmp.rms_m[a]
+    text = ", ".join(f"{a} {cmp.rms_m[a]:.4g} m" for a in AXES)
+    lines += [f"Estimate error (the companion's measured position, offboard.csv, minus the truth, sim_truth.csv, "
+              f"at the HIL step of each of its {cmp.t_s.size} samples; truth time = time_usec - "
+              f"{cmp.offset_us:.0f} us): RMS {text}.", ""]
+    if ulog is not None:
+        px4_t, _, e = px4_log_error(cmp, ulog)
+        if px4_t.size:
+            text = ", ".join(f"{a} {math.sqrt(float(np.nanmean(e[:, k] ** 2))):.4g} m" for k, a in enumerate(AXES))
+            lines += [f"PX4's logged estimate (px4.ulg) minus the truth over the same flight window: RMS {text} "
+                      f"({px4_t.size} samples).", ""]
+        else:
+            lines += ["PX4's logged estimate does not overlap the companion's flight window: not compared.", ""]
+    note = "PX4's own log not overlaid (no readable px4.ulg)" if ulog is None and mode == "px4" else None
+    figures.append(_guarded("fig_estimate_vs_truth", lambda: _fig_estimate(cmp, ulog, source, out, note)))
+    return RunExtras(tuple(figures), metrics, tuple(lines))
+
+
+def _guarded(key: str, draw: Callable[[], FigureResult]) -> FigureResult:
+    try:
+        return draw()
+    except Exception as exc:  # a broken figure must not lose the report; it says so
+        return FigureResult(key, key, None, f"plot failed: {exc!r}")
+
+
 # ----------------------------------------------------------------------------- markdown
 
 def _unit(name: str) -> str:
@@ -549,7 +899,8 @@ def split_summary(summary: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str,
     return run, metrics, rows
 
 
-def write_report(out_dir: str | os.PathLike[str], summary: Mapping[str, Any], figures: Sequence[Any]) -> Path:
+def write_report(out_dir: str | os.PathLike[str], summary: Mapping[str, Any], figures: Sequence[Any], *,
+                 log: Mapping[str, np.ndarray] | None = None, run_files: bool = True) -> Path:
     """Write ``out_dir/report.md``: run info, metrics, expectations (pass/fail), figures; returns its path.
 
     ``summary``: scenario, controller, seed, status, crashed, crash_reason, ...
@@ -558,10 +909,19 @@ def write_report(out_dir: str | os.PathLike[str], summary: Mapping[str, Any], fi
     ``expectations`` or ``expect``; other scalar entries go to the run table.
     ``figures`` are ``FigureResult``s (from ``write_plots``), paths, or
     mappings with filename/title/note.
+
+    With ``run_files`` the run directory's own files add what
+    ``write_run_extras`` draws (PX4 runs: Fig. 15; MAVLink runs: the state
+    source, the estimate-vs-truth figure and the estimate RMS rows, PX4's
+    px4.ulg); ``log`` saves re-reading log.csv for Fig. 15.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     run, metrics, exps = split_summary(summary)
+    extras = write_run_extras(out, summary, log) if run_files else RunExtras((), {}, ())
+    if extras.figures:  # a figure drawn here replaces one of the same key the caller passed
+        keys = {f.key for f in extras.figures}
+        figures = [f for f in figures if _fig_filename(f, out)[0] not in keys] + list(extras.figures)
     lines = [f"# quadlink run: {fmt_value(summary.get('scenario'))}", ""]
     lines += ["| run | |", "|---|---|"]
     for k in RUN_KEYS[:5]:  # always shown, n/a when the summary does not say
@@ -573,10 +933,15 @@ def write_report(out_dir: str | os.PathLike[str], summary: Mapping[str, Any], fi
 
     metrics = {k: v for k, v in metrics.items() if k not in ("crashed", "completed")}
     lines += ["## Metrics", ""]
-    if metrics:
+    if metrics or extras.metrics:
         lines += _metric_rows(metrics)
+        lines += [f"| {_cell(k)} | {fmt_value(v)} | {_unit(k)} |" for k, v in extras.metrics.items()]
         lines += ["", "n/a: the metric could not be computed from this log (column absent, "
                   "window empty, or the error never stayed in the settling band)."]
+        if extras.metrics:
+            lines += ["", "estimate_rms_error_*: the companion's measured position minus the truth, computed "
+                      "by this report from offboard.csv and sim_truth.csv (not in summary.json; "
+                      "see State estimate)."]
     else:
         lines.append("No metrics in the summary.")
     lines.append("")
@@ -593,6 +958,9 @@ def write_report(out_dir: str | os.PathLike[str], summary: Mapping[str, Any], fi
     else:
         lines.append("The scenario states no expectations.")
     lines.append("")
+
+    if extras.lines:
+        lines += ["## State estimate", ""] + list(extras.lines)
 
     lines += ["## Figures", ""]
     skipped: list[str] = []

@@ -22,6 +22,7 @@ its chain, not by the CPU), so the file takes about 30 s.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import time
@@ -180,3 +181,35 @@ def test_a_shifted_autopilot_clock_joins_to_the_same_log(runs, tmp_path):
     assert len(a["t_s"]) == len(b["t_s"]) > 0
     for k in ("x_m", "ex_m", "ey_m", "ez_m", "phi_rad", "omega_1_rad_s"):
         assert np.array_equal(a[k], b[k], equal_nan=True), k
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGHUP"])
+def test_a_signal_to_quadlink_run_stops_every_child_and_leaves_a_summary(tmp_path, sig):
+    import signal
+    import subprocess
+    import sys
+
+    out = tmp_path / f"signalled-{sig}"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    p = subprocess.Popen([sys.executable, "-m", "bridge.cli", "run", str(SCENARIO), "--mode", "mock", "--out", str(out),
+                          "--no-progress"], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        t_end = time.monotonic() + 60
+        while time.monotonic() < t_end and not ((out / "offboard.csv").exists()
+                                                and (out / "offboard.csv").stat().st_size > 2000):
+            time.sleep(0.1)
+        assert (out / "offboard.csv").exists(), "the run never started flying"
+        p.send_signal(getattr(signal, sig))
+        code = p.wait(timeout=20)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert code == 130
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "interrupted" and sig in summary["error"]
+    assert (out / "log.csv").exists()
+    deadline = time.monotonic() + 2.0
+    while _alive_with(str(out)) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert _alive_with(str(out)) == []

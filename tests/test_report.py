@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import re
+import struct
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -176,3 +178,135 @@ def test_flat_runner_summaries_are_read_like_nested_ones(tmp_path):
     cmp_text = write_comparison(tmp_path, [("nominal", log, flat)]).read_text()
     row = [ln for ln in cmp_text.splitlines() if ln.startswith("| nominal")][0]
     assert row.rstrip(" |").endswith("no (run failed)")
+
+
+# ----------------------------------------------------------------------------- runs through MAVLink / PX4
+
+STEP_US = 4000
+OFFSET_US = 1_000_000  # a nolockstep PX4: its clock runs 1 s ahead of the simulator's
+EST_BIAS = (0.001, -0.002, 0.003)  # what the fake estimator gets wrong, per axis [m]
+ULG_BIAS = (0.004, 0.005, 0.006)  # PX4's logged estimate minus the truth, world frame [m]
+
+
+def _truth_xyz(t_us: np.ndarray) -> np.ndarray:
+    t = t_us * 1e-6
+    return np.column_stack([np.sin(3.0 * t), 0.5 * np.cos(2.0 * t), 1.0 - np.exp(-t)])  # ~m/s: a bad join shows
+
+
+def _write_csv(path: Path, cols: dict[str, np.ndarray]) -> None:
+    names = list(cols)
+    with LogWriter(path, names) as w:
+        for row in np.column_stack([cols[c] for c in names]):
+            w.write_row(row)
+
+
+def _ulog_msg(kind: bytes, payload: bytes) -> bytes:
+    return struct.pack("<HB", len(payload), kind[0]) + payload
+
+
+def _ulog_bytes(t_us: np.ndarray, ned: np.ndarray) -> bytes:
+    """A minimal valid ULog v1: header, flag bits, one format, one subscription, vehicle_local_position data."""
+    out = b"ULog\x01\x12\x35" + bytes([1]) + struct.pack("<Q", 0)
+    out += _ulog_msg(b"B", bytes(40))  # no (in)compatible flags
+    out += _ulog_msg(b"F", b"vehicle_local_position:uint64_t timestamp;uint64_t timestamp_sample;"
+                           b"float x;float y;float z;")
+    out += _ulog_msg(b"A", struct.pack("<BH", 0, 7) + b"vehicle_local_position")
+    for t, (x, y, z) in zip(t_us, ned):  # published 1 ms after the sample, as PX4 does
+        out += _ulog_msg(b"D", struct.pack("<HQQfff", 7, int(t) + 1000, int(t), x, y, z))
+    return out
+
+
+def fake_mavlink_run(out: Path, *, ulg: bytes | None = None, n: int = 500) -> dict:
+    """A run directory as ``--mode px4`` leaves it (log.csv, offboard.csv, sim_truth.csv), no PX4 needed."""
+    t_sim = (np.arange(2 * n + 100) + 1) * STEP_US  # the simulator's HIL steps
+    truth = _truth_xyz(t_sim)
+    off = np.full(t_sim.size, float(OFFSET_US))
+    off[:5] = np.nan  # before the first actuator message the offset is unknown
+    _write_csv(out / "sim_truth.csv", {"time_usec": t_sim.astype(float), "x_m": truth[:, 0], "y_m": truth[:, 1],
+                                       "z_m": truth[:, 2], "autopilot_clock_offset_us": off})
+    k = np.arange(n) * 2 + 50  # the companion at half the HIL rate, from step 50 on
+    t_comp = t_sim[k] + OFFSET_US  # its time_usec: PX4's clock
+    est = truth[k] + np.array(EST_BIAS)
+    _write_csv(out / "offboard.csv", {"t_s": (t_comp - t_comp[0]) * 1e-6, "time_usec": t_comp.astype(float),
+                                      "x_m": est[:, 0], "y_m": est[:, 1], "z_m": est[:, 2]})
+    _write_csv(out / "log.csv", synthetic_log(n=n, telemetry=()))
+    if ulg is not None:
+        (out / "px4.ulg").write_bytes(ulg)
+    return {"scenario": "paper_px4", "controller": "robust", "seed": 0, "mode": "px4", "status": "completed",
+            "rms_error_x": 0.01, "interface": "rates",
+            "px4": {"version": "v1.13", "lockstep": False, "state_source": "ekf2_vision"}}
+
+
+def _valid_ulg() -> bytes:
+    t_sim = (np.arange(1100) + 1) * STEP_US
+    enu = _truth_xyz(t_sim) + np.array(ULG_BIAS)
+    ned = np.column_stack([enu[:, 1], enu[:, 0], -enu[:, 2]])  # x_ned = y_world, y_ned = x_world, z_ned = -z
+    return _ulog_bytes(t_sim + OFFSET_US, ned)
+
+
+def _metric(text: str, name: str) -> float:
+    return float(re.search(rf"\| {name} \| ([^ |]+) \|", text).group(1))
+
+
+def test_a_px4_run_gets_fig15_the_state_source_and_the_estimate_error(tmp_path):
+    summary = fake_mavlink_run(tmp_path, ulg=_valid_ulg())
+    text = write_report(tmp_path, summary, []).read_text()
+    for name in ("fig15_px4_position.png", "fig_estimate_vs_truth.png"):
+        data = (tmp_path / name).read_bytes()
+        assert data.startswith(PNG_MAGIC) and len(data) > 5000
+        assert f"]({name})" in text
+    assert "paper Fig. 15" in text
+    assert "flew on **ekf2_vision**" in text and "EKF2 fusing the simulator's pose as vision" in text
+    # The join undoes the 1 s clock offset: the RMS is the estimator's bias, not the trajectory's motion in 1 s.
+    for a, bias in zip("xyz", EST_BIAS):
+        assert _metric(text, f"estimate_rms_error_{a}_m") == pytest.approx(abs(bias), rel=1e-3)
+    assert "px4.ulg was read" in text and "timestamp_sample" in text
+    # PX4's NED estimate in the z-up world: swapping x/y or z's sign would not give the world-frame biases.
+    m = re.search(r"px4\.ulg\) minus the truth.*RMS x ([\d.e-]+) m, y ([\d.e-]+) m, z ([\d.e-]+) m", text)
+    assert m is not None
+    assert [float(v) for v in m.groups()] == pytest.approx(ULG_BIAS, rel=1e-3)
+
+
+@pytest.mark.parametrize("ulg", [b"\x00garbage, not a ULog\xff" * 10, b"ULog\x01\x12\x35\x01" + bytes(8) + b"\x05"],
+                         ids=["garbage", "truncated"])
+def test_an_unreadable_ulg_costs_one_line_not_the_report(tmp_path, ulg):
+    summary = fake_mavlink_run(tmp_path, ulg=ulg, n=200)
+    text = write_report(tmp_path, summary, []).read_text()
+    lines = [ln for ln in text.splitlines() if "px4.ulg could not be read" in ln]
+    assert len(lines) == 1 and "Traceback" not in text
+    assert (tmp_path / "fig_estimate_vs_truth.png").exists() and (tmp_path / "fig15_px4_position.png").exists()
+    assert _metric(text, "estimate_rms_error_z_m") == pytest.approx(EST_BIAS[2], rel=1e-3)
+
+
+def test_without_pyulog_the_report_says_so_and_carries_on(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "pyulog", None)  # import pyulog now raises ImportError
+    summary = fake_mavlink_run(tmp_path, ulg=_valid_ulg(), n=200)
+    text = write_report(tmp_path, summary, [], run_files=True).read_text()
+    assert "px4.ulg could not be read: pyulog is not installed" in text
+    assert "estimate_rms_error_x_m" in text
+
+
+def test_a_mock_run_names_its_scenario_state_source_and_an_inprocess_run_gets_none(tmp_path):
+    mock = tmp_path / "mock"
+    mock.mkdir()
+    summary = fake_mavlink_run(mock, n=200)
+    summary.update(mode="mock", scenario="paper_simulink")
+    del summary["px4"]
+    (mock / "scenario.yaml").write_text("name: paper_simulink\ncontroller:\n  state_source: truth\n")
+    text = write_report(mock, summary, []).read_text()
+    assert "flew on **truth**" in text and "simulator's truth passed on by the mock" in text
+    assert "scenario.yaml controller.state_source" in text
+    assert not (mock / "fig15_px4_position.png").exists()  # not a PX4 run
+    assert (mock / "fig_estimate_vs_truth.png").exists() and "px4.ulg" not in text  # the mock has no ulg
+    inproc = tmp_path / "inproc"
+    inproc.mkdir()
+    text = write_report(inproc, {"scenario": "paper_simulink", "mode": "inprocess"}, []).read_text()
+    assert "State estimate" not in text and "estimate_rms_error" not in text
+
+
+def test_a_px4_run_with_its_files_missing_says_what_was_not_drawn(tmp_path):
+    text = write_report(tmp_path, {"scenario": "paper_px4", "mode": "px4", "px4": {"state_source": "ekf2"}},
+                        []).read_text()
+    assert "flew on **ekf2**" in text and "GPS/baro/mag" in text
+    assert "fig15_px4_position" in text and "log.csv absent" in text
+    assert "offboard.csv absent" in text and "px4.ulg: not in the run directory" in text
