@@ -1,7 +1,7 @@
 # The paper's Section 5.2 run (its Simulink simulation), as exactly as the paper
 # states it; every value the paper does not give is marked "not in the paper"
 # with the reason for the value chosen. Equations and readings:
-# /work/shared/equations.md (cited as "eq.md N"). Units are SI; names carry them.
+# ../shared/equations.md beside the repository (cited as "eq.md N"). Units are SI; names carry them.
 #
 # The other scenarios extend this file and change only what differs.
 
@@ -36,10 +36,10 @@ vehicle:
     B_m_N_m_s_rad: 0.0002
     J_m_kg_m2: 4.9e-6
     L_H: 0.7e-3
-    current_limit_A: 30.0  # not in the paper: an ordinary 30 A ESC; hover needs ~2 A
+    current_limit_A: 30.0  # not in the paper: an ordinary 30 A ESC; hover draws 3.0 A a motor
     omega_max_rad_s: 850.0  # not in the paper: full-scale speed for u = 1, below the ~895 rad/s no-load speed at 11.1 V
   battery:
-    voltage_V: 11.1  # not in the paper: a 3S LiPo (eq.md 3); hover needs ~6 V, well under full throttle
+    voltage_V: 11.1  # not in the paper: a 3S LiPo (eq.md 3); hover needs 4.9 V, well under full throttle
     internal_resistance_ohm: 0.0  # not in the paper: an ideal source, as the paper's V enters eq. 4 directly
 
 # Drag of the airframe (paper 5.1). The paper gives none of these values:
@@ -88,7 +88,7 @@ esc:
 motor_loop:
   k_omega: 30.0  # paper
   k0_omega: 200.0  # not in the paper: s^2 + 30 s + 200 has roots -10, -20 (real, Hurwitz)
-  k_i: 1000.0  # printed k_i = 1 does not fly (1 s current time constant, eq.md 9); current loop well above the speed loop
+  k_i: 1000.0  # printed k_i = 1 gives a 1 s current time constant (eq.md 9): here it flies (2.0 mm final) but tracks the current with 2 A RMS error; 1000 puts the current loop well above the speed loop
   k0_i: 10.0  # not in the paper (eq.md 9): s^2 + 1000 s + 10, Hurwitz, removes a constant current offset
   # Super-twisting gains: the paper's printed values. They are slow (lambda_omega2
   # = 5 rad/s^3 lets xi_omega2 move 5 rad/s^2 per second, so it barely follows
