@@ -20,6 +20,15 @@ How it works:
 4. Cross-field checks (``Scenario.__post_init__``): duration > 0, sensor
    periods multiples of the physics period, outer-loop gains Hurwitz
    (``controllers.gains.check_hurwitz``), controller/ESC pairing.
+5. Limits, so that a typo cannot start a run that never ends or a model that
+   means nothing: every number finite and within ``MAX_MAGNITUDE``; the
+   duration at most ``MAX_DURATION_S``; ``rates.esc_hz`` (the base tick, the
+   fastest rate) at most ``MAX_ESC_HZ`` and ``physics_hz >= controller_hz``;
+   wind, initial state and reference within ``MAX_WIND_KMH``,
+   ``MAX_DISTANCE_M``, ``MAX_SPEED_M_S``, ``MAX_RATE_RAD_S``. The file itself
+   is UTF-8 text of at most ``MAX_FILE_BYTES`` and ``MAX_YAML_NODES`` nodes
+   (anchors counted as expanded), so a binary file, a wrong encoding or an
+   alias bomb is an error naming the file, not a traceback.
 
 Every problem is a ``ScenarioError(file, key_path, found, expected)``; all the
 problems of one file are collected and raised together (``err.errors``), the
@@ -58,7 +67,21 @@ T = TypeVar("T")
 __all__ = [
     "METRIC_NAMES", "BOOL_METRICS", "ScenarioError", "ControllerConfig", "Expectation",
     "Scenario", "build", "load_scenario", "scenario_to_dict",
+    "MAX_DURATION_S", "MAX_ESC_HZ", "MAX_MAGNITUDE", "MAX_DISTANCE_M", "MAX_SPEED_M_S", "MAX_RATE_RAD_S",
+    "MAX_WIND_KMH", "MAX_FILE_BYTES", "MAX_YAML_NODES",
 ]
+
+# Limits (section 5 of the module text). Generous for any quadrotor run, small enough that a wrong
+# exponent is caught at load instead of running for days or overflowing the model.
+MAX_DURATION_S = 3600.0  # one hour of vehicle time (~4 GB of log at 1 kHz)
+MAX_ESC_HZ = 100_000.0  # the base tick; physics and controller periods are multiples of it
+MAX_MAGNITUDE = 1e9  # any number in a scenario (gains reach 1e5)
+MAX_DISTANCE_M = 10_000.0  # initial position and reference positions
+MAX_SPEED_M_S = 100.0  # initial velocity
+MAX_RATE_RAD_S = 100.0  # initial body rates
+MAX_WIND_KMH = 300.0  # wind.speed_kmh (a strong hurricane)
+MAX_FILE_BYTES = 1 << 20  # a scenario file (the largest in scenarios/ is ~3 KB)
+MAX_YAML_NODES = 100_000  # YAML nodes in one file, aliases expanded
 
 
 # --------------------------------------------------------------------------- errors
@@ -80,7 +103,7 @@ def _show(value: object) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, str):
-        return repr(value)
+        return repr(value if len(value) <= 80 else value[:77] + "...")  # a whole file is not a message
     if isinstance(value, Mapping):
         return "a mapping" if value else "an empty mapping"
     if isinstance(value, float):
@@ -417,14 +440,19 @@ class ControllerConfig:
     wind_measured: the paper's assumption that the aerodynamic forces and
     torques are measured (pitot tubes) and fed to the control law; False gives
     the controller zeros and leaves the wind to the estimators.
-    state_source: where the controller's state comes from ("truth" only for now).
+    state_source: what the controller flies on. In process always the
+    simulator's truth. Through MAVLink, the autopilot's estimate: "truth"
+    (the mock passes the simulator's ODOMETRY on; against PX4 it is taken
+    as "ekf2"), "ekf2" (PX4's EKF2 on GPS, baro, mag and IMU; the mock adds
+    its EKF2-like estimate error) or "ekf2_vision" (EKF2 also fusing the
+    simulator's pose as vision odometry, bridge/px4/airframes).
     """
 
     name: Literal["robust", "nominal", "px4_pid"] = "robust"
     outer: OuterLoopGains = field(default_factory=OuterLoopGains)
     px4: Px4Gains = field(default_factory=Px4Gains)
     wind_measured: bool = True
-    state_source: Literal["truth"] = "truth"
+    state_source: Literal["truth", "ekf2", "ekf2_vision"] = "truth"
 
 
 # The ESC mode each frame controller's output is meant for: the paper's
@@ -444,6 +472,76 @@ def _rate_fields(obj: object, prefix: str = "") -> list[tuple[str, float]]:
         elif f.name.endswith("_hz") and isinstance(v, (int, float)) and not isinstance(v, bool):
             out.append((_join(prefix, f.name), float(v)))
     return out
+
+
+def _numbers(obj: object, path: str) -> typing.Iterator[tuple[str, float]]:
+    """Every float in a (nested) config value, with its key path (tuples as ``[i]``)."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        for f in dataclasses.fields(obj):
+            if f.init and f.metadata.get("yaml", True):
+                yield from _numbers(getattr(obj, f.name), _join(path, f.name))
+    elif isinstance(obj, (tuple, list)):
+        for i, v in enumerate(obj):
+            yield from _numbers(v, f"{path}[{i}]")
+    elif isinstance(obj, float):
+        yield path, obj
+
+
+def _limit_problems(sc: "Scenario") -> list[ParamError]:
+    """The limits of the module text, section 5."""
+    out: list[ParamError] = []
+    for path, v in _numbers(sc, ""):
+        if not math.isfinite(v):
+            out.append(ParamError(path, "a finite number", v))
+        elif abs(v) > MAX_MAGNITUDE:
+            out.append(ParamError(path, f"a number within +-{MAX_MAGNITUDE:g} (bridge.scenario.MAX_MAGNITUDE)", v))
+    if out:
+        return out  # the bounds below would only repeat these
+
+    def bound(path: str, values: Sequence[float], limit: float, what: str, unit: str, first: int = 0) -> None:
+        for i, v in enumerate(values, first):
+            if abs(v) > limit:
+                p = f"{path}[{i}]" if len(values) > 1 or first else path
+                out.append(ParamError(p, f"{what} of at most {limit:g} {unit}", v))
+
+    if sc.rates.esc_hz > MAX_ESC_HZ:
+        out.append(ParamError("rates.esc_hz", f"at most {MAX_ESC_HZ:g} Hz (the base tick; "
+                              "bridge.scenario.MAX_ESC_HZ)", sc.rates.esc_hz))
+    w = sc.wind
+    if w.model != "none":
+        bound("wind.speed_kmh", (w.speed_kmh,), MAX_WIND_KMH, "a wind speed", "km/h")
+        for name in ("w20_m_s", "airspeed_m_s"):
+            v = getattr(w, name, None)
+            if v is not None:
+                bound(f"wind.{name}", (v,), MAX_WIND_KMH / 3.6, "a wind speed", "m/s")
+    ini = sc.initial
+    bound("initial.position_m", ini.position_m, MAX_DISTANCE_M, "a distance from the origin", "m")
+    bound("initial.velocity_m_s", ini.velocity_m_s, MAX_SPEED_M_S, "a speed", "m/s")
+    bound("initial.body_rates_rad_s", ini.body_rates_rad_s, MAX_RATE_RAD_S, "a body rate", "rad/s")
+    ref = sc.reference
+    for name in ("target_m", "start_m", "center_m"):
+        bound(f"reference.{name}", getattr(ref, name), MAX_DISTANCE_M, "a distance from the origin", "m")
+    for name in ("radius_m", "altitude_m"):
+        bound(f"reference.{name}", (getattr(ref, name),), MAX_DISTANCE_M, "a distance", "m")
+    for k, row in enumerate(ref.waypoints):
+        bound(f"reference.waypoints[{k}]", row[1:4], MAX_DISTANCE_M, "a distance from the origin", "m", 1)
+    return out
+
+
+def _parse_rates(value: Any, path: str, ctx: _Ctx) -> Any:
+    """``rates``: the physics may not step slower than the controller, said as such (RatesConfig's own
+    check is that the controller period is a multiple of the physics period, which implies it)."""
+    if isinstance(value, Mapping):
+        defaults = {f.name: f.default for f in dataclasses.fields(RatesConfig)}
+        phys, ctrl = value.get("physics_hz", defaults["physics_hz"]), value.get("controller_hz",
+                                                                              defaults["controller_hz"])
+        if (all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in (phys, ctrl))
+                and math.isfinite(phys) and math.isfinite(ctrl) and phys < ctrl):
+            return ctx.error(_join(path, "controller_hz"), ctrl,
+                             f"a rate <= physics_hz ({phys:g} Hz): physics_hz >= controller_hz, the physics "
+                             "cannot step slower than the controller (its period is a multiple of the "
+                             "physics period)")
+    return _build(RatesConfig, value, path, ctx)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -487,8 +585,13 @@ class Scenario:
               or round(self.duration_s * 1e6) % self.rates.controller_period_us):
             out.append(ParamError("duration_s", f"a whole number of controller periods "
                                   f"({self.rates.controller_period_us} us)", self.duration_s))
+        elif self.duration_s > MAX_DURATION_S:
+            out.append(ParamError("duration_s", f"at most {MAX_DURATION_S:g} s (bridge.scenario.MAX_DURATION_S)",
+                                  self.duration_s))
         if self.seed < 0:
             out.append(ParamError("seed", "an integer >= 0", self.seed))
+        seen = {q.field_name for q in out}
+        out += [q for q in _limit_problems(self) if q.field_name not in seen]
         physics_us = self.rates.physics_period_us
         for path, rate in _rate_fields(self.sensors, "sensors"):
             if rate == 0:
@@ -557,6 +660,7 @@ def _parse_expect(value: Any, path: str, ctx: _Ctx) -> Any:
 
 
 _FIELD_PARSERS[(Scenario, "expect")] = _parse_expect
+_FIELD_PARSERS[(Scenario, "rates")] = _parse_rates
 
 
 # --------------------------------------------------------------------------- files, extends, overrides
@@ -569,9 +673,21 @@ def _display(path: Path) -> str:
         return str(path)
 
 
+class _TooManyNodes(Exception):
+    pass
+
+
 def _node_lines(node: yaml.Node, path: str, lines: dict[str, int], leaves: set[str],
-                dup: list[tuple[str, int]]) -> None:
-    """Line (1-based) of every key path in a composed YAML tree; duplicate keys into ``dup``."""
+                dup: list[tuple[str, int]], budget: list[int] | None = None) -> None:
+    """Line (1-based) of every key path in a composed YAML tree; duplicate keys into ``dup``.
+
+    ``budget``: nodes left to visit (aliases are visited as expanded); _TooManyNodes when spent.
+    """
+    if budget is None:
+        budget = [MAX_YAML_NODES]
+    budget[0] -= 1
+    if budget[0] < 0:
+        raise _TooManyNodes
     if isinstance(node, yaml.MappingNode):
         seen: set[str] = set()
         for k, v in node.value:
@@ -581,14 +697,14 @@ def _node_lines(node: yaml.Node, path: str, lines: dict[str, int], leaves: set[s
                 dup.append((sub, k.start_mark.line + 1))
             seen.add(key)
             lines[sub] = k.start_mark.line + 1
-            _node_lines(v, sub, lines, leaves, dup)
+            _node_lines(v, sub, lines, leaves, dup, budget)
     else:
         leaves.add(path)
         if isinstance(node, yaml.SequenceNode):
             for i, v in enumerate(node.value):
                 sub = f"{path}[{i}]"
                 lines[sub] = v.start_mark.line + 1
-                _node_lines(v, sub, lines, leaves, dup)
+                _node_lines(v, sub, lines, leaves, dup, budget)
 
 
 # origin of a key path: (file shown, line or None, how: "file" | "--set ...")
@@ -598,12 +714,34 @@ _Origin = tuple[str, "int | None", str]
 def _read_file(path: Path, shown: str) -> tuple[dict[str, Any], dict[str, _Origin], set[str]]:
     """One YAML file -> (mapping, origin of each key path, leaf paths). Syntax errors name the line."""
     try:
-        text = path.read_text(encoding="utf-8")
+        with path.open("rb") as f:
+            raw = f.read(MAX_FILE_BYTES + 1)
     except OSError as e:
         raise ScenarioError(shown, "", shown, "a readable scenario file", e.strerror or str(e)) from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise ScenarioError(shown, "", f"a file of more than {MAX_FILE_BYTES} bytes",
+                            f"a scenario file of at most {MAX_FILE_BYTES} bytes (bridge.scenario.MAX_FILE_BYTES)")
+    nul = raw.find(b"\x00")
+    if nul >= 0:
+        raise ScenarioError(shown, "", "binary data (a NUL byte)", "a YAML text file", f"byte {nul}")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = raw.count(b"\n", 0, e.start) + 1
+        raise ScenarioError(shown, "", f"byte 0x{raw[e.start]:02x}, not UTF-8", "a UTF-8 text file",
+                            f"line {line}, byte {e.start}") from None
     try:
         node = yaml.compose(text, Loader=yaml.SafeLoader)
+        lines: dict[str, int] = {}
+        leaves: set[str] = set()
+        dup: list[tuple[str, int]] = []
+        _node_lines(node, "", lines, leaves, dup)
         data = yaml.safe_load(text)
+    except _TooManyNodes:
+        raise ScenarioError(shown, "", f"more than {MAX_YAML_NODES} YAML nodes (aliases expanded)",
+                            "a scenario of reasonable size (bridge.scenario.MAX_YAML_NODES)") from None
+    except RecursionError:
+        raise ScenarioError(shown, "", "nesting too deep to read", "a scenario nested a few levels deep") from None
     except yaml.MarkedYAMLError as e:
         mark = e.problem_mark or e.context_mark
         where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "unknown line"
@@ -612,10 +750,6 @@ def _read_file(path: Path, shown: str) -> tuple[dict[str, Any], dict[str, _Origi
         raise ScenarioError(shown, "", str(e), "valid YAML") from None
     if not isinstance(data, dict):
         raise ScenarioError(shown, "", data, "a mapping of scenario keys at the top level", "line 1")
-    lines: dict[str, int] = {}
-    leaves: set[str] = set()
-    dup: list[tuple[str, int]] = []
-    _node_lines(node, "", lines, leaves, dup)
     if dup:
         errs = [ScenarioError(shown, p, "a second value", "each key once per mapping", f"line {n}")
                 for p, n in dup]

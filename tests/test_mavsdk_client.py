@@ -83,9 +83,37 @@ class Chain:
             f.close()
 
 
-@pytest.fixture
-def chain(tmp_path):
-    c = Chain(tmp_path)
+class Px4Chain(Chain):
+    """The simulator (real time, no lockstep) and PX4 v1.13.3 nolockstep SITL on quadlink's airframe."""
+
+    def __init__(self, tmp: Path) -> None:
+        from bridge.px4_sitl import Px4Process
+
+        self.px4 = Px4Process(os.environ["QUADLINK_PX4_SITL"], tmp / "px4run", lockstep=False, instance=7)
+        self.hil_port, self.api_port = self.px4.ports.hil_tcp, self.px4.ports.offboard_udp
+        env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+        self.logs = {"sim": open(tmp / "sim.log", "w+")}
+        self.procs = [subprocess.Popen([sys.executable, "-m", "bridge.cli", "sim", SCENARIO, "--hil",
+                                        f"tcp://127.0.0.1:{self.hil_port}", "--speed", "1", "--free-run", *SIM_SET],
+                                       cwd=ROOT, env=env, stdout=self.logs["sim"], stderr=subprocess.STDOUT)]
+        self.px4.start()
+
+    def output(self) -> str:
+        return super().output() + "\n--- px4\n" + self.px4.console_text()[-3000:]
+
+    def close(self) -> None:
+        self.px4.stop()
+        super().close()
+
+
+_PX4 = os.environ.get("QUADLINK_PX4_SITL", "")
+
+
+@pytest.fixture(params=["mock", pytest.param("px4", marks=pytest.mark.skipif(
+    not (_PX4 and os.access(_PX4, os.X_OK)), reason="QUADLINK_PX4_SITL does not name a PX4 SITL launcher"))])
+def chain(request, tmp_path):
+    c = Chain(tmp_path) if request.param == "mock" else Px4Chain(tmp_path)
+    c.kind = request.param
     try:
         yield c
     finally:
@@ -144,26 +172,35 @@ async def _fly(chain: Chain) -> dict:
         seen["mode2"] = await _until(tel.flight_mode, lambda f: f == FlightMode.HOLD, 3.0, "HOLD after stop")
         await action.land()
         seen["mode3"] = await _until(tel.flight_mode, lambda f: f == FlightMode.LAND, 3.0, "LAND")
-        seen["armed2"] = await _until(tel.armed, lambda a: not a, 12.0, "disarmed after landing")
+        # PX4 lands at MPC_LAND_SPEED 0.7 m/s and disarms COM_DISARM_LAND 2 s after touchdown (the mock
+        # here: 1 m/s, 1 s)
+        land_s = 12.0 if getattr(chain, "kind", "mock") == "mock" else 30.0
+        seen["armed2"] = await _until(tel.armed, lambda a: not a, land_s, "disarmed after landing")
         seen["final_alt_m"] = (await tel.position()).relative_altitude_m
     return seen
 
 
-def test_mavsdk_sees_arms_flies_offboard_holds_lands_and_disarms_the_mock(chain):
+def test_mavsdk_sees_arms_flies_offboard_holds_lands_and_disarms(chain):
+    """The same client and the same expectations against the mock and against PX4 v1.13.3."""
     try:
-        seen = asyncio.run(asyncio.wait_for(_fly(chain), TEST_TIMEOUT_S))
+        seen = asyncio.run(asyncio.wait_for(_fly(chain), TEST_TIMEOUT_S + (50 if chain.kind == "px4" else 0)))
     except BaseException as e:
         raise AssertionError(f"{type(e).__name__}: {e}\n{chain.output()}") from e
     pos = seen["position"]
-    assert pos.latitude_deg == pytest.approx(47.397742, abs=1e-5)  # PX4's SITL home
+    # PX4's SITL home (EKF2's GPS estimate of it, against PX4)
+    assert pos.latitude_deg == pytest.approx(47.397742, abs=1e-5)
     assert pos.longitude_deg == pytest.approx(8.545594, abs=1e-5)
-    assert pos.absolute_altitude_m == pytest.approx(488.0, abs=0.5)
-    assert abs(pos.relative_altitude_m) < 0.2
+    assert pos.absolute_altitude_m == pytest.approx(488.0, abs=1.0)
+    assert abs(pos.relative_altitude_m) < 0.3
     att = seen["attitude"]
     assert abs(att.roll_deg) < 2 and abs(att.pitch_deg) < 2
-    assert seen["armed0"] is False and seen["mode0"] == FlightMode.HOLD
-    assert seen["battery"].voltage_v == pytest.approx(11.1, abs=0.2)
-    assert seen["health"].is_armable and seen["health"].is_gyrometer_calibration_ok
+    assert seen["armed0"] is False and seen["mode0"] != FlightMode.UNKNOWN
+    if chain.kind == "mock":
+        assert seen["mode0"] == FlightMode.HOLD
+        assert seen["battery"].voltage_v == pytest.approx(11.1, abs=0.2)  # PX4 simulates its own battery
+    assert seen["health"].is_armable
+    if chain.kind == "mock":  # PX4 v1.13.3 SITL leaves the gyro calibration health bit clear
+        assert seen["health"].is_gyrometer_calibration_ok
     assert seen["armed1"] is True
     assert seen["mode1"] == FlightMode.OFFBOARD
     assert seen["climb_m"] > 1.0 and seen["in_air"] is True

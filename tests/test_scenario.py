@@ -94,20 +94,26 @@ def test_ci_smoke_extends_the_paper_run_shorter_and_looser() -> None:
     assert limit > 0.01
 
 
-def test_paper_px4_pairs_the_px4_controller_with_open_loop_escs() -> None:
+def test_paper_px4_is_section_5_2_flown_by_the_robust_controller_through_px4() -> None:
     s = load_scenario(ROOT / "scenarios" / "paper_px4.yaml")
     paper = load_scenario(ROOT / "scenarios" / "paper_simulink.yaml")
-    assert (s.controller.name, s.esc.mode) == ("px4_pid", "open_loop")
+    assert (s.controller.name, s.esc.mode, s.esc.law) == ("robust", "speed_loop", "robust")
+    assert s.controller.state_source == "ekf2_vision" and not s.controller.wind_measured
     # Section 5.3: "identical flight references, initial conditions, UAV
     # parameters, parametric variations and external disturbances".
     assert (s.reference, s.initial, s.vehicle, s.variations, s.wind) == (
         paper.reference, paper.initial, paper.vehicle, paper.variations, paper.wind)
+    # the printed 5.3 attitude gain; the position gains stay 5.2's (scenario file: why)
+    assert s.controller.outer.phi.k1 == s.controller.outer.theta.k1 == 30.6
+    assert s.controller.outer.x == paper.controller.outer.x and s.controller.outer.z == paper.controller.outer.z
 
 
-def test_paper_px4_can_be_flown_by_the_papers_controller_with_its_documented_overrides() -> None:
-    s = load_scenario(ROOT / "scenarios" / "paper_px4.yaml",
-                      ["controller.name=robust", "esc.mode=speed_loop", "rates.controller_hz=1000"])
-    assert (s.controller.name, s.esc.mode, s.rates.controller_period_us) == ("robust", "speed_loop", 1000)
+def test_the_px4_pid_comparison_keeps_the_5_3_conditions_on_open_loop_escs() -> None:
+    s = load_scenario(ROOT / "scenarios" / "paper_px4_pid.yaml")
+    px4 = load_scenario(ROOT / "scenarios" / "paper_px4.yaml")
+    assert (s.controller.name, s.esc.mode, s.rates.controller_period_us) == ("px4_pid", "open_loop", 4000)
+    assert (s.reference, s.initial, s.vehicle, s.variations, s.wind) == (
+        px4.reference, px4.initial, px4.vehicle, px4.variations, px4.wind)
 
 
 def test_strong_wind_is_harder_than_the_paper() -> None:
@@ -401,3 +407,97 @@ def test_controller_config_defaults_follow_the_paper() -> None:
     c = ControllerConfig()
     assert (c.name, c.wind_measured, c.state_source) == ("robust", True, "truth")
     assert Scenario(name="x", duration_s=1.0).esc.mode == "speed_loop"
+
+
+# --------------------------------------------------------------------------- limits (issue 8)
+# A file that is not text, or a number that cannot be meant, is a ScenarioError naming the file and
+# key path (the CLI's exit 2), never a traceback and never a run that does not end.
+
+def _cli_validate(path: Path, capsys: pytest.CaptureFixture[str]) -> tuple[int, str]:
+    from bridge.cli import main
+
+    code = main(["validate", str(path)])
+    return code, capsys.readouterr().err
+
+
+def test_a_file_that_is_not_utf8_is_exit_2_naming_the_file_and_line(tmp_path: Path,
+                                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    p = tmp_path / "latin1.yaml"
+    p.write_bytes(b"name: t\nduration_s: 1.0\ndescription: caf\xe9\n")  # Latin-1, not UTF-8
+    e = error_of(p)
+    assert e.file == str(p) and "UTF-8" in e.expected and "0xe9" in str(e) and "line 3" in str(e)
+    code, err = _cli_validate(p, capsys)
+    assert code == 2 and str(p) in err and "Traceback" not in err
+
+
+def test_a_binary_file_is_exit_2_naming_the_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import random
+
+    p = tmp_path / "binary.yaml"
+    rng = random.Random(3)
+    p.write_bytes(bytes(rng.randrange(256) for _ in range(4096)))
+    e = error_of(p)
+    assert e.file == str(p) and ("text" in e.expected or "UTF-8" in e.expected)
+    code, err = _cli_validate(p, capsys)
+    assert code == 2 and str(p) in err
+
+
+def test_an_oversized_file_an_alias_bomb_and_deep_nesting_are_errors(tmp_path: Path) -> None:
+    big = tmp_path / "big.yaml"
+    big.write_text(minimal() + "#" * scenario_module.MAX_FILE_BYTES + "\n", encoding="utf-8")
+    assert "at most" in error_of(big).expected
+    bomb = "a: &a [x, x, x, x, x, x, x, x, x, x]\n"
+    for i in range(1, 9):  # 10**9 leaves once expanded
+        bomb += f"{chr(97 + i)}: &{chr(97 + i)} [" + ", ".join([f"*{chr(96 + i)}"] * 10) + "]\n"
+    e = error_of(write(tmp_path, "bomb.yaml", minimal(bomb)))
+    assert "YAML nodes" in str(e.found)
+    e = error_of(write(tmp_path, "deep.yaml", minimal("d: " + "[" * 5000 + "]" * 5000 + "\n")))
+    assert "nest" in e.expected
+
+
+def test_a_duration_beyond_the_bound_is_rejected_and_the_bound_itself_loads(tmp_path: Path) -> None:
+    e = error_of(write(tmp_path, "long.yaml", "name: t\nduration_s: 1.0e+12\n"))
+    assert e.key_path == "duration_s" and len(e.errors) == 1
+    assert f"at most {scenario_module.MAX_DURATION_S:g} s" in e.expected and "1000000000000.0" in str(e)
+    ok = write(tmp_path, "hour.yaml", f"name: t\nduration_s: {scenario_module.MAX_DURATION_S}\n")
+    assert load_scenario(ok).duration_s == scenario_module.MAX_DURATION_S
+
+
+@pytest.mark.parametrize("body, key", [
+    ("reference: {yaw_rad: .inf}\n", "reference.yaw_rad"),
+    ("initial: {euler_rad: [0.0, .nan, 0.0]}\n", "initial.euler_rad[1]"),
+    ("controller: {px4: {mpc_xy_p: 1.0e+300}}\n", "controller.px4.mpc_xy_p"),
+])
+def test_every_number_is_finite_and_of_sane_magnitude(tmp_path: Path, body: str, key: str) -> None:
+    e = error_of(write(tmp_path, "num.yaml", minimal(body)))
+    assert key in {x.key_path for x in e.errors}, str(e)
+    assert str(tmp_path) in str(e)
+
+
+@pytest.mark.parametrize("body, key, expected", [
+    ("rates: {esc_hz: 500000.0, physics_hz: 1000.0}\n", "rates.esc_hz", "at most 100000 Hz"),
+    ("wind: {model: constant, speed_kmh: 1.0e+4}\n", "wind.speed_kmh", "at most 300 km/h"),
+    ("initial: {position_m: [0.0, 0.0, 1.0e+7]}\n", "initial.position_m[2]", "at most 10000 m"),
+    ("initial: {velocity_m_s: [500.0, 0.0, 0.0]}\n", "initial.velocity_m_s[0]", "at most 100 m/s"),
+    ("initial: {body_rates_rad_s: [0.0, 0.0, 1000.0]}\n", "initial.body_rates_rad_s[2]", "at most 100 rad/s"),
+    ("reference: {type: waypoints, waypoints: [[0.0, 0.0, 0.0, 20000.0, 0.0]]}\n", "reference.waypoints[0][3]",
+     "at most 10000 m"),
+])
+def test_rates_and_magnitudes_have_upper_bounds_named_by_key_path(tmp_path: Path, body: str, key: str,
+                                                                   expected: str) -> None:
+    p = write(tmp_path, "big.yaml", minimal(body))
+    e = error_of(p)
+    hit = [x for x in e.errors if x.key_path == key]
+    assert hit and expected in hit[0].expected and str(p) in str(e), str(e)
+    assert "line 3" in str(hit[0])  # where the value was written
+
+
+def test_physics_slower_than_the_controller_is_rejected_with_that_reason(tmp_path: Path) -> None:
+    p = write(tmp_path, "slow.yaml", minimal("rates: {physics_hz: 250.0, controller_hz: 1000.0}\n"))
+    e = error_of(p)
+    assert e.key_path == "rates.controller_hz" and "physics_hz >= controller_hz" in e.expected
+    assert e.found == 1000.0 and "line 3" in str(e)
+    s = load_scenario(write(tmp_path, "equal.yaml", minimal("rates: {physics_hz: 1000.0, controller_hz: 1000.0}\n")))
+    assert s.rates.physics_period_us == s.rates.controller_period_us
+    e = error_of(write(tmp_path, "slow2.yaml", minimal()), ("rates.physics_hz=500.0",))  # default controller 1 kHz
+    assert e.key_path == "rates.controller_hz" and "--set rates.physics_hz=500.0" not in e.note

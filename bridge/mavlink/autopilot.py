@@ -75,6 +75,33 @@ Commander, as PX4 v1.13 (differences in docs below):
   here), then the landing ends with the auto-disarm. The failsafe modes are
   flown by ``controllers.px4_pid``.
 
+Hostile input (checked at this boundary; nothing from a peer can raise or reach a controller):
+- A setpoint whose *used* fields (by its type_mask) are not finite is dropped
+  and counted (``rejected_non_finite``); one with a finite value beyond the
+  mock's bounds (position ``MAX_SETPOINT_POSITION_M``, velocity
+  ``MAX_SETPOINT_SPEED_M_S``, body rate ``MAX_SETPOINT_RATE_RAD_S``) likewise
+  (``rejected_out_of_range``). A dropped setpoint does not feed the stream:
+  the previous one holds and, if they continue, COM_OF_LOSS_T's failsafe
+  takes over, as PX4's offboard timeout does.
+- A COMMAND_LONG/INT with a parameter it uses non-finite or out of range
+  (arm: param1 0/1, param2 finite or NaN = not set; set mode: param1..3 in 0..255;
+  takeoff: param7 NaN (default) or a finite altitude within
+  ``MAX_ALTITUDE_M``; message interval: param2 finite, <= ``MAX_INTERVAL_US``)
+  is answered MAV_RESULT_DENIED and counted (``commands_denied``).
+- HIL messages from the simulator with non-finite fields, a non-unit
+  quaternion or latitude/longitude outside +-90/+-180 deg are not given to
+  the estimator (counted as above); a HIL_SENSOR still clocks its step (so
+  lockstep goes on), the estimate holds. A HIL_SENSOR time beyond
+  ``MAX_TIME_US`` is dropped; one more than ``MAX_HIL_JUMP_US`` ahead of the
+  last starts a new session, as one that goes back by more than 1 s does.
+- API datagrams longer than ``max_datagram_bytes`` are dropped whole
+  (``oversized_datagrams``): the parser's cost is per byte, so this bounds the
+  cost of one datagram.
+- A controller whose state or output goes non-finite (position/rate control,
+  mixer) is reset, counted (``controller_resets``) and the vehicle enters the
+  failsafe (HOLD, then COM_OBL_ACT), flown by the freshly reset baseline; an
+  estimate that goes non-finite resets the estimator (``estimator_resets``).
+
 Where the mock differs from PX4:
 - it answers from the first HIL step (PX4 boots for ~0.5 s of sim time) and
   sends heartbeats on the host clock, also before a simulator is there
@@ -121,6 +148,8 @@ __all__ = [
     "AIRFRAME_TUNING", "AutopilotConfig", "MockAutopilot", "AutopilotStatistics", "px4_custom_mode", "decode_px4_custom_mode",
     "MODE_CODES", "PX4_MAIN_OFFBOARD", "PX4_MAIN_AUTO", "PX4_SUB_LOITER", "PX4_SUB_LAND", "PX4_SUB_TAKEOFF",
     "FORCE_MAGIC", "DEFAULT_ONBOARD_RATES_HZ", "DEFAULT_NORMAL_RATES_HZ",
+    "MAX_SETPOINT_POSITION_M", "MAX_SETPOINT_SPEED_M_S", "MAX_SETPOINT_RATE_RAD_S", "MAX_ALTITUDE_M",
+    "MAX_INTERVAL_US", "MAX_TIME_US", "MAX_HIL_JUMP_US",
 ]
 
 # ----------------------------------------------------------------------------- PX4 modes
@@ -215,21 +244,38 @@ _ACK_FAILED = m.MAV_RESULT_FAILED
 
 _UINT16_MAX = 65535
 _INT16_MAX = 32767
+
+# Bounds on what a peer may ask (beyond them a value is "out of range": dropped or DENIED, counted).
+MAX_SETPOINT_POSITION_M = 100_000.0  # local NED position setpoints: 100 km about the origin
+MAX_SETPOINT_SPEED_M_S = 100.0  # velocity feed-forward
+MAX_SETPOINT_RATE_RAD_S = 100.0  # body rates (PX4's MC_*RATE_MAX tops out at 1800 deg/s = 31 rad/s)
+MAX_ALTITUDE_M = 100_000.0  # |takeoff altitude AMSL|
+MAX_INTERVAL_US = 2**31 - 1  # PX4 keeps message intervals in an int32 of microseconds
+MAX_TIME_US = 2**53  # HIL time_usec: 285 years, exact in a float64 (controllers take t * 1e-6)
+MAX_HIL_JUMP_US = 10_000_000  # a simulator clock jumping further ahead than this is a new session
+_MAX_DEGE7_LAT, _MAX_DEGE7_LON = 900_000_000, 1_800_000_000
+_isfinite = math.isfinite
 _FLIGHT_SW_VERSION = (1 << 24) | (13 << 16) | (3 << 8) | 255  # "v1.13.3, official" as PX4 encodes it
 _CAPABILITIES = (m.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | m.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
                  | m.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE | m.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
                  | m.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED | m.MAV_PROTOCOL_CAPABILITY_MISSION_INT)
 
 
-# Per-airframe parameter defaults, as PX4's airframe start-up files set them. The paper's vehicle
-# (quad_x, 1.3 kg, I_xx = 0.081 kg m^2, about 3x an iris) needs twice PX4's default roll/pitch rate
-# gains for its rate loop to keep up with an outer loop streaming body rates (the offboard "rates"
-# interface): with MC_*RATE_K = 1 the section 5.2 step oscillates in roll (RMS error 0.2 m), with 2
-# it tracks within ~2 cm. quad_w is PX4's iris (10016): PX4's defaults.
-AIRFRAME_TUNING: dict[str, dict[str, float]] = {
-    "quad_x": {"MC_ROLLRATE_K": 2.0, "MC_PITCHRATE_K": 2.0, "SYS_AUTOSTART": 4001},
-    "quad_w": {},
-}
+# Per-airframe parameter defaults, as PX4's airframe start-up files set them: quad_x is the paper's
+# vehicle with the values of quadlink's own PX4 airframe (bridge/px4/airframes/v1.13/4901_quadlink_x,
+# which real PX4 boots with: rate gains fitted to its inertia and thrust, docs/px4.md); quad_w is
+# PX4's iris (10016): PX4's defaults.
+def _airframe_tuning() -> dict[str, dict[str, float]]:
+    from bridge.px4_sitl import airframe_defaults
+
+    from .params import PX4_PARAMS
+
+    known = {p.name for p in PX4_PARAMS}
+    quad_x = {k: v for k, v in airframe_defaults("v1.13").items() if k in known}
+    return {"quad_x": {**quad_x, "SYS_AUTOSTART": 4901.0}, "quad_w": {}}
+
+
+AIRFRAME_TUNING: dict[str, dict[str, float]] = _airframe_tuning()
 
 
 # ----------------------------------------------------------------------------- configuration
@@ -264,6 +310,7 @@ class AutopilotConfig:
     idle_status_interval_us: int = 1_000_000  # SYS_STATUS/EXTENDED_SYS_STATE on host time while no sim runs
     takeoff_reached_m: float = 0.15  # TAKEOFF ends within this of the target altitude
     esc_mode: Literal["speed_loop", "open_loop"] = "speed_loop"  # the simulator's ESC: scales the baseline's thrust
+    max_datagram_bytes: int = 8192  # an API datagram longer than this is dropped whole (0: no limit)
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -275,7 +322,8 @@ class AutopilotConfig:
             raise ValueError("system_id must be 1..255 and component_id 0..255")
         for name in ("companion_wait_us", "companion_gate_us", "companion_gate_start_us", "truth_wait_us",
                      "hil_state_interval_us", "hil_esc_interval_us", "hil_odometry_interval_us",
-                     "hil_battery_interval_us", "heartbeat_interval_us", "idle_status_interval_us"):
+                     "hil_battery_interval_us", "heartbeat_interval_us", "idle_status_interval_us",
+                     "max_datagram_bytes"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"{name}: expected an integer >= 0, found {v!r}")
@@ -302,9 +350,15 @@ class AutopilotStatistics:
     companion_wait_total_us: int = 0  # host time from ODOMETRY out to the matching setpoint in
     companion_wait_max_us: int = 0
     setpoints_in: int = 0
-    setpoints_rejected: int = 0
+    setpoints_rejected: int = 0  # a frame or type_mask the mock does not fly, or a degenerate quaternion
+    rejected_non_finite: int = 0  # setpoints and HIL messages dropped: a used field NaN or +-inf
+    rejected_out_of_range: int = 0  # ... a used field finite but beyond the bounds (module docstring)
     commands_in: int = 0
     commands_unsupported: int = 0
+    commands_denied: int = 0  # answered MAV_RESULT_DENIED: a used parameter non-finite, out of range or invalid
+    oversized_datagrams: int = 0  # API datagrams longer than max_datagram_bytes, dropped unparsed
+    controller_resets: int = 0  # position/rate control or mixer state went non-finite: reset, failsafe
+    estimator_resets: int = 0  # the estimate went non-finite: estimator reset
     failsafes: int = 0
     arms: int = 0
     disarms: int = 0
@@ -558,8 +612,11 @@ class MockAutopilot:
         self.hil.reset()
         self._hil_connected = True
         if self._last_hil_t >= 0:
-            # a new simulator session: its clock restarts; keep vehicle time monotonic
+            # a new simulator session: its clock restarts; keep vehicle time monotonic (unless that
+            # would outgrow the telemetry's uint64 time fields after hostile restarts: then start over)
             self._hil_offset_us = self.t_us + (self._hil_step_us or _DEFAULT_STEP_US)
+            if self._hil_offset_us > 2**62:
+                self._hil_offset_us = 0
             self._last_hil_t = -1
         self.estimator.reset()
         self._reset_vehicle_keep_time()
@@ -633,15 +690,27 @@ class MockAutopilot:
         for msg in self.hil.events():
             self._on_hil_message(msg, now_us)
 
+    def _reject(self, out_of_range: bool) -> None:
+        st = self.statistics
+        if out_of_range:
+            st.rejected_out_of_range += 1
+        else:
+            st.rejected_non_finite += 1
+
     def _on_hil_message(self, msg: Any, now_us: int) -> None:
         mid = msg.get_msgId()
         if mid == m.MAVLINK_MSG_ID_HIL_SENSOR:
             if msg.id != 0:
                 return  # only the primary IMU drives the cycle (PX4 v1.14+)
             T = int(msg.time_usec)
-            if T < self._last_hil_t - 1_000_000:
-                # the simulator's clock went back by more than a second: a restarted simulator
-                # (over UDP there is no connect event); start a new session, as on a TCP reconnect
+            if T > MAX_TIME_US:
+                self._reject(True)
+                return  # not a clock we can keep
+            if self._last_hil_t >= 0 and (T < self._last_hil_t - 1_000_000
+                                          or T > self._last_hil_t + MAX_HIL_JUMP_US):
+                # the simulator's clock went back by more than a second (or leapt ahead by more than
+                # MAX_HIL_JUMP_US): a restarted simulator (over UDP there is no connect event); start a
+                # new session, as on a TCP reconnect
                 self._statustext(m.MAV_SEVERITY_WARNING, "Simulator restarted")
                 self.hil_disconnected(now_us)
                 self.hil_connected(now_us)
@@ -655,30 +724,47 @@ class MockAutopilot:
             self.statistics.hil_sensor_in += 1
             self._learn_hil_step(T)
             self._last_hil_t = T
-            self._last_sensor = msg
-            self.estimator.on_sensor(msg)
+            if _hil_sensor_ok(msg):
+                self._last_sensor = msg
+                self.estimator.on_sensor(msg)
+            else:
+                self._reject(False)  # the step still runs (lockstep), on the estimate it had
             self._pending_T = T
             self._pending_host_us = now_us
             if not self._truth_per_step or T < self._truth_due_T:
                 self._run_cycle(now_us)  # PX4 runs on the IMU sample; the rest of the step is used next step
         elif mid == m.MAVLINK_MSG_ID_HIL_STATE_QUATERNION:
-            self.estimator.on_truth(msg)
+            bad = _truth_fault(msg)
+            if bad is None:
+                self.estimator.on_truth(msg)
+            else:
+                self._reject(bad)  # still the step's truth for the cycle's trigger: the estimate holds
             self._last_truth_t = int(msg.time_usec)
             if self._last_truth_t == self._last_hil_t and self.config.estimator.kind == "groundtruth":
                 self._truth_per_step = True  # (again, after a step without it)
                 self._maybe_run_truth_cycle(now_us)
         elif mid == m.MAVLINK_MSG_ID_HIL_GPS:
+            if abs(msg.lat) > _MAX_DEGE7_LAT or abs(msg.lon) > _MAX_DEGE7_LON:
+                self._reject(True)
+                return
             self._last_gps = msg
             self.estimator.on_gps(msg)
         elif mid == m.MAVLINK_MSG_ID_ODOMETRY:
-            self.estimator.on_odometry(msg)
+            bad = _odometry_fault(msg)
+            if bad is None:
+                self.estimator.on_odometry(msg)
+            else:
+                self._reject(bad)
             self._last_odom_t = int(msg.time_usec)
             if self._last_odom_t == self._last_hil_t and self.config.estimator.kind == "groundtruth":
                 self._odom_per_step = True  # from now on a step's truth includes its ODOMETRY
                 self._maybe_run_truth_cycle(now_us)
         elif mid == MAVLINK_MSG_ID_ESC_STATUS:
             if msg.index == 0:
-                self._esc = msg
+                if _all_finite(msg.voltage) and _all_finite(msg.current):
+                    self._esc = msg
+                else:
+                    self._reject(False)
         elif mid == m.MAVLINK_MSG_ID_BATTERY_STATUS:
             v = [x for x in msg.voltages if x != _UINT16_MAX]
             if v:
@@ -711,6 +797,8 @@ class MockAutopilot:
         self.statistics.cycles += 1
         self._last_cycle_host_us = now_us
         self.estimate = self.estimator.update(t)
+        if not _estimate_finite(self.estimate):
+            self._estimator_fault(t)
         self._commander(t)
         self._step_T = T
         if self._api_silent:
@@ -763,6 +851,8 @@ class MockAutopilot:
         self._wait_gate = False
         t = self.t_us
         u = self.flight.outputs(self, t) if self.armed else None
+        if self.armed and not self.flight.healthy(u):
+            u = self._controller_fault(t)
         if u is None:
             self._u[:] = 0.0
         else:
@@ -778,6 +868,34 @@ class MockAutopilot:
         if self._battery_t_us is not None and 0 < t - self._battery_t_us <= 100_000:
             self._battery_mah += self._battery_a * (t - self._battery_t_us) * 1e-6 / 3.6
         self._battery_t_us = t
+
+    def _controller_fault(self, t: int) -> np.ndarray | None:
+        """A controller's state or output went non-finite: reset it and fail safe (PX4 takes its failsafe).
+
+        The failsafe mode is flown at once by the reset baseline; if that too is not finite
+        (no usable estimate), the outputs are zero for this step.
+        """
+        self.statistics.controller_resets += 1
+        self.flight.reset(hard=True)
+        self._statustext(m.MAV_SEVERITY_CRITICAL, "Controller state not finite: reset")
+        if not self.failsafe:
+            self._begin_failsafe(t, "controller fault")
+        elif self.mode != "LAND":
+            self._set_mode("LAND", t, keep_failsafe=True)
+        u = self.flight.outputs(self, t)
+        if not self.flight.healthy(u):
+            self.flight.reset(hard=True)
+            return None
+        return u
+
+    def _estimator_fault(self, t: int) -> None:
+        """The estimate went non-finite: start the estimator over (invalid until it converges again)."""
+        self.statistics.estimator_resets += 1
+        self.estimator.reset()
+        self.estimate = self.estimator.update(t)
+        self._statustext(m.MAV_SEVERITY_CRITICAL, "Estimate not finite: estimator reset")
+        if self.armed and not self.failsafe:
+            self._begin_failsafe(t, "estimator fault")
 
     # ------------------------------------------------------------------ commander
     def _height(self) -> float:
@@ -897,12 +1015,18 @@ class MockAutopilot:
         self.mode = mode
 
     def _offboard_available(self, t: int) -> bool:
-        """PX4's rule: setpoints above 2 Hz for at least 1 s, the newest within COM_OF_LOSS_T."""
+        """PX4 v1.13.3's rule, as measured: one setpoint is enough, the newest within COM_OF_LOSS_T.
+
+        PX4's documentation asks for a stream above 2 Hz for 1 s, but its
+        commander (offboard_control_update) takes OFFBOARD at the first
+        setpoint: the COM_OF_LOSS_T hysteresis delays only the loss, so
+        MAVSDK's "one setpoint, then offboard.start()" works (docs/px4.md).
+        """
         if self._sp_last_t is None or self._sp_stream_start is None:
             return False
         if t - self._sp_last_t > int(self.params.get("COM_OF_LOSS_T") * 1e6):
             return False
-        return self._sp_last_t - self._sp_stream_start >= 1_000_000 and self._setpoint.kind != "none"
+        return self._setpoint.kind != "none"
 
     def _prearm_failure(self) -> str | None:
         if not self._sim_running(self._host_us):
@@ -968,12 +1092,18 @@ class MockAutopilot:
 
     # ------------------------------------------------------------------ MAVLink API links
     def receive_mavlink(self, data: bytes, now_us: int, link: int = 0) -> None:
-        """Bytes from a companion or ground station on API link ``link``."""
+        """One datagram from a companion or ground station on API link ``link`` (UDP, as PX4's)."""
         self._host_us = now_us
         if not self.config.lockstep:
             self.t_us = now_us - self._boot_host_us
         ln = self.links[link]
-        ln.conn.receive_data(data)
+        cap = self.config.max_datagram_bytes
+        if cap and len(data) > cap:
+            self.statistics.oversized_datagrams += 1
+            ln.conn.statistics.bytes_in += len(data)
+            ln.conn.statistics.garbage_bytes += len(data)
+            return
+        ln.conn.receive_datagram(data)  # one UDP datagram: whole frames only (a cut-off tail holds nothing back)
         for msg in ln.conn.events():
             self._on_api_message(ln, msg, now_us)
         self._drain_params(ln)
@@ -1059,10 +1189,10 @@ class MockAutopilot:
         if msg.group_mlx != 0:
             return  # PX4's multicopter mixers take group 0 only
         c = msg.controls
-        vals = []
-        for k in range(4):
-            v = float(c[k])
-            vals.append(0.0 if v != v else v)
+        vals = (float(c[0]), float(c[1]), float(c[2]), float(c[3]))
+        if not _all_finite(vals):
+            self._reject(False)  # PX4 ignores it: the previous setpoint holds, the stream may time out
+            return
         sp = self._setpoint
         sp.kind = "actuator"
         # PX4 clamps: roll/pitch/yaw to [-1, 1], thrust to [0, 1] (multicopter)
@@ -1074,14 +1204,19 @@ class MockAutopilot:
     def _on_attitude_target(self, ln: _ApiLink, msg: Any, now_us: int) -> None:
         tm = int(msg.type_mask)
         sp = self._setpoint
-        thrust = float(msg.thrust)
-        if thrust != thrust or (tm & 64):
-            thrust = sp.thrust
-        if tm & 128:  # attitude ignored: body rates (ignored rates are 0)
-            r = [0.0 if (tm & b) else float(v) for b, v in
+        rates = [0.0 if (tm & b) else float(v) for b, v in
                  ((1, msg.body_roll_rate), (2, msg.body_pitch_rate), (4, msg.body_yaw_rate))]
+        thrust = sp.thrust if (tm & 64) else float(msg.thrust)
+        used = rates + [thrust] + ([] if (tm & 128) else [float(x) for x in msg.q])
+        if not _all_finite(used):
+            self._reject(False)
+            return
+        if max(abs(r) for r in rates) > MAX_SETPOINT_RATE_RAD_S:
+            self._reject(True)
+            return
+        if tm & 128:  # attitude ignored: body rates (ignored rates are 0)
             sp.kind = "rates"
-            sp.rates_frd = (r[0], r[1], r[2])
+            sp.rates_frd = (rates[0], rates[1], rates[2])
         else:
             q = [float(x) for x in msg.q]
             n = math.sqrt(sum(x * x for x in q))
@@ -1090,9 +1225,7 @@ class MockAutopilot:
                 return
             sp.kind = "attitude"
             sp.q_ned_frd = (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
-            r = [0.0 if (tm & b) else float(v) for b, v in
-                 ((1, msg.body_roll_rate), (2, msg.body_pitch_rate), (4, msg.body_yaw_rate))]
-            sp.rates_frd = (r[0], r[1], r[2])
+            sp.rates_frd = (rates[0], rates[1], rates[2])
         sp.thrust = _clip(thrust, 0.0, 1.0)
         sp.stamp_us = int(msg.time_boot_ms) * 1000
         self._note_setpoint(ln, sp.stamp_us, stamp_ms=True)
@@ -1102,11 +1235,24 @@ class MockAutopilot:
         if msg.coordinate_frame != m.MAV_FRAME_LOCAL_NED or (tm & 7):
             self.statistics.setpoints_rejected += 1  # the mock takes local NED positions only
             return
+        pos = (float(msg.x), float(msg.y), float(msg.z))
+        # a velocity component whose bit is set is not controlled: 0 feed-forward (its field may be NaN)
+        vel = None if (tm & 56) == 56 else tuple(0.0 if (tm & b) else float(v) for b, v in
+                                                  ((8, msg.vx), (16, msg.vy), (32, msg.vz)))
+        yaw = None if (tm & 1024) else float(msg.yaw)
+        used = pos + (vel or ()) + ((yaw,) if yaw is not None else ())
+        if not _all_finite(used):
+            self._reject(False)
+            return
+        if (max(abs(x) for x in pos) > MAX_SETPOINT_POSITION_M
+                or (vel is not None and max(abs(v) for v in vel) > MAX_SETPOINT_SPEED_M_S)):
+            self._reject(True)
+            return
         sp = self._setpoint
         sp.kind = "position"
-        sp.position_ned = (float(msg.x), float(msg.y), float(msg.z))
-        sp.velocity_ned = None if (tm & 56) == 56 else (float(msg.vx), float(msg.vy), float(msg.vz))
-        sp.yaw_rad = None if (tm & 1024) else float(msg.yaw)
+        sp.position_ned = pos
+        sp.velocity_ned = vel  # type: ignore[assignment]
+        sp.yaw_rad = yaw
         sp.stamp_us = int(msg.time_boot_ms) * 1000
         self._note_setpoint(ln, sp.stamp_us, stamp_ms=True)
 
@@ -1120,20 +1266,30 @@ class MockAutopilot:
         p7 = msg.z if is_int else msg.param7
         result, after = _ACK_UNSUPPORTED, None
         if cmd == m.MAV_CMD_COMPONENT_ARM_DISARM:
-            forced = int(round(p2)) == FORCE_MAGIC if p2 == p2 else False
-            if int(round(p1)) == 1:
-                result, _ = self._arm(forced)
-            elif int(round(p1)) == 0:
-                result = self._disarm("by external command", forced=forced)
-            else:
+            # param2 is optional: NaN is "not set" (MAVSDK sends NaN for parameters it leaves out; PX4
+            # reads it as not forced); +-inf is no value at all
+            if not _isfinite(p1) or (p2 == p2 and not _isfinite(p2)):
                 result = _ACK_DENIED
+            else:
+                forced = p2 == p2 and int(round(p2)) == FORCE_MAGIC
+                if int(round(p1)) == 1:
+                    result, _ = self._arm(forced)
+                elif int(round(p1)) == 0:
+                    result = self._disarm("by external command", forced=forced)
+                else:
+                    result = _ACK_DENIED
         elif cmd == m.MAV_CMD_DO_SET_MODE:
-            if not (int(p1) & m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED):
+            if not all(_isfinite(x) and 0.0 <= x < 256.0 for x in (p1, p2, p3)):
+                result = _ACK_DENIED  # base mode, PX4 main and sub mode are uint8
+            elif not (int(p1) & m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED):
                 result = _ACK_DENIED
             else:
-                result = self._request_mode(int(round(p2)), int(round(p3)))
+                result = self._request_mode(int(round(p2)) & 0xFF, int(round(p3)) & 0xFF)
         elif cmd == m.MAV_CMD_NAV_TAKEOFF:
-            result = self._request_takeoff(p7)
+            if p7 == p7 and not (_isfinite(p7) and abs(p7) <= MAX_ALTITUDE_M):
+                result = _ACK_DENIED  # NaN is MAVLink's "default altitude"; +-inf or beyond the bound is not
+            else:
+                result = self._request_takeoff(p7)
         elif cmd == m.MAV_CMD_NAV_LAND:
             result = self._request_mode(PX4_MAIN_AUTO, PX4_SUB_LAND)
         elif cmd == m.MAV_CMD_SET_MESSAGE_INTERVAL:
@@ -1161,6 +1317,8 @@ class MockAutopilot:
             result, after = (_ACK_ACCEPTED, [hp]) if hp is not None else (_ACK_TEMP_REJECTED, None)
         if result == _ACK_UNSUPPORTED:
             st.commands_unsupported += 1
+        elif result == _ACK_DENIED:
+            st.commands_denied += 1
         ln.send(m.MAVLink_command_ack_message(cmd, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
         for a in after or ():
             ln.send(a)
@@ -1204,8 +1362,8 @@ class MockAutopilot:
         mid = _as_id(p1)
         if mid == 0:
             return _ACK_ACCEPTED  # heartbeat stays at 1 Hz
-        if mid < 0 or p2 != p2 or (mid not in _NAME_OF):
-            return _ACK_DENIED
+        if mid < 0 or (mid not in _NAME_OF) or not _isfinite(p2) or p2 > MAX_INTERVAL_US:
+            return _ACK_DENIED  # NaN, +-inf or beyond PX4's int32 microseconds: not an interval
         s = ln.streams.get(mid)
         if s is None:
             s = ln.streams[mid] = _Stream(0)
@@ -1497,6 +1655,56 @@ class MockAutopilot:
         return m.MAVLink_vfr_hud_message(gs, gs, hdg, thr, alt, float(v[2]))
 
 
+# The baseline's state vectors (controllers.px4_pid): what a non-finite value would poison for good.
+_PID_STATE = ("_v_prev", "_w_prev", "_vel_dot", "_vel_int", "_rate_int")
+
+
+def _all_finite(values: Any) -> bool:
+    for v in values:
+        if not _isfinite(v):
+            return False
+    return True
+
+
+def _quat_ok(q: Any) -> bool | None:
+    """None: a usable attitude quaternion; False: a component not finite; True: finite but not near unit."""
+    if not _all_finite(q):
+        return False
+    n2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]
+    return None if 0.25 < n2 < 2.25 else True
+
+
+def _hil_sensor_ok(msg: Any) -> bool:
+    return _all_finite((msg.xacc, msg.yacc, msg.zacc, msg.xgyro, msg.ygyro, msg.zgyro, msg.xmag, msg.ymag,
+                        msg.zmag, msg.abs_pressure, msg.diff_pressure, msg.pressure_alt, msg.temperature))
+
+
+def _truth_fault(msg: Any) -> bool | None:
+    """HIL_STATE_QUATERNION: None if usable, else True (out of range) / False (not finite)."""
+    if not _all_finite((msg.rollspeed, msg.pitchspeed, msg.yawspeed)):
+        return False
+    q = _quat_ok(msg.attitude_quaternion)
+    if q is not None:
+        return q
+    if abs(msg.lat) > _MAX_DEGE7_LAT or abs(msg.lon) > _MAX_DEGE7_LON:
+        return True
+    return None
+
+
+def _odometry_fault(msg: Any) -> bool | None:
+    """ODOMETRY from the simulator: None if usable, else True (out of range) / False (not finite)."""
+    if not _all_finite((msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)):
+        return False
+    return _quat_ok(msg.q)
+
+
+def _estimate_finite(est: StateEstimate) -> bool:
+    acc = 0.0
+    for a in (est.position_m, est.velocity_m_s, est.quaternion, est.euler_rad, est.body_rates_rad_s):
+        acc += float(a @ a)
+    return math.isfinite(acc)
+
+
 def _as_id(param: float) -> int:
     if param != param or param < 0 or param > 0xFFFFFF:
         return -1
@@ -1557,10 +1765,34 @@ class _FlightControl:
         elif name == "THR_MDL_FAC":
             self._mixer = None
 
-    def reset(self) -> None:
+    def reset(self, hard: bool = False) -> None:
+        """Integrators and filter memories to zero; ``hard`` also rebuilds the baseline and mixer
+        at their next use (after a fault nothing of their state is trusted)."""
         if self._pid is not None:
             self._pid.reset()
+        if hard:
+            self._pid = None
+            self._mixer = None
         self._rate_t_prev = None
+
+    def healthy(self, u: np.ndarray | None) -> bool:
+        """The outputs (None: idle) and the baseline's memories (integrators, filters) are finite."""
+        if u is not None:
+            u = np.asarray(u, dtype=float)
+            if not math.isfinite(float(u @ u)):
+                return False
+        pid = self._pid
+        if pid is None:
+            return True
+        acc = 0.0
+        for name in _PID_STATE:
+            a = getattr(pid, name, None)
+            if a is not None:
+                acc += float(a @ a)
+        f = getattr(pid, "_dgyro", None)
+        if f is not None:
+            acc += float(f.d1 @ f.d1) + float(f.d2 @ f.d2)
+        return math.isfinite(acc)
 
     def on_mode_change(self, mode: str) -> None:
         # a new controller takes over: start its integrators from zero (PX4 resets on mode switches)

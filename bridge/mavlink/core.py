@@ -9,22 +9,40 @@ number and returns the bytes for the caller's transport.
 Framing is our own, in front of pymavlink's generated ``MAVLink.decode`` (which
 unpacks a whole, known-good frame):
 
-1. Bytes before a start marker (0xFD MAVLink 2, 0xFE MAVLink 1) are garbage:
-   skipped and counted (``garbage_bytes``).
-2. At a marker, wait for the header, then for the whole frame (its length is in
-   the header). Nothing is decoded before the frame's last byte has arrived.
-3. A frame with unknown incompatibility flags, an over-long payload for its
-   message, a message id the dialect does not know (its CRC cannot be checked),
-   or a bad CRC (X.25 with the message's CRC_EXTRA, computed here so
-   pymavlink's ``MAV_IGNORE_CRC`` environment switch cannot turn it off) is
-   counted and the parser **resyncs one byte after the marker**: a corrupted
-   length byte or a marker byte inside a payload then costs only that frame,
-   never the good frames behind it (the MAVLink C parser would swallow them).
-   The price: a genuine frame of a message we do not know is rescanned, so its
-   payload bytes count as garbage (and a marker byte inside it as another
-   error).
+1. Bytes before a plausible frame start are garbage: skipped and counted
+   (``garbage_bytes``). A plausible start is a marker (0xFD MAVLink 2, 0xFE
+   MAVLink 1) followed by a payload length > 0 (MAVLink 2 truncation never
+   removes the first payload byte, MAVLink 1 has no message without fields)
+   and, for MAVLink 2, incompatibility flags 0 or 1 (signed). A marker that
+   fails this is garbage too, skipped without a frame check.
+2. At a plausible start, wait for the header, then for the whole frame (its
+   length is in the header). Nothing is decoded before the frame's last byte
+   has arrived. ``receive_datagram(data)`` (UDP) is the same for one whole
+   datagram, whose end is the end of its frames: a start cut off by it is
+   rejected at once (``bad_length``) instead of holding back the next datagram.
+3. A frame with an over-long payload for its message, a message id the dialect
+   does not know (its CRC cannot be checked), or a bad CRC (X.25 with the
+   message's CRC_EXTRA, computed here so pymavlink's ``MAV_IGNORE_CRC``
+   environment switch cannot turn it off) is counted and the parser **resyncs
+   one byte after the marker**: a corrupted length byte or a marker byte inside
+   a payload then costs only that frame, never the good frames behind it (the
+   MAVLink C parser would swallow them). The price: a genuine frame of a message
+   we do not know is rescanned, so its payload bytes count as garbage (and a
+   marker byte inside it as another error).
 4. Sequence numbers are tracked per (system, component); a gap of ``k`` counts
    ``k`` drops (MAVLink's definition of packet loss).
+
+Cost of garbage. Runs of garbage are skipped by one C-level regular-expression
+search for the next plausible start; each plausible start costs one header
+check and at most one C-level CRC over at most 263 bytes, then the scan moves
+on one byte. So the parser makes at most one frame check per byte received,
+whatever the input (``statistics.candidates`` counts them, ``crc_bytes`` the
+bytes run through the CRC; tests/test_fuzz_endpoints.py asserts these counts).
+Measured on this project's 2-core machine, per byte of 60 KB of garbage:
+repeated ``FE 00`` (the flood of issue 8) 1.2-1.5 us before this parser,
+0.015 us now (no frame check at all); random bytes 0.005 us; the worst pattern
+found (``FE 01`` repeated: a CRC check every 2 bytes) 1.2 us before, 0.37 us
+now.
 
 Nothing in ``receive_data`` raises on hostile input: every failure is a counter
 in ``statistics``. ``send`` raises ``MavlinkLocalError`` when *our* message cannot
@@ -39,6 +57,8 @@ other message.
 
 from __future__ import annotations
 
+import binascii
+import re
 import struct
 from collections import deque
 from collections.abc import Iterator, Sequence
@@ -70,17 +90,34 @@ _HEADER_V2 = 10
 _HEADER_V1 = 6
 _SIGNATURE_LEN = 13
 _IFLAG_SIGNED = 0x01
+# A plausible frame start: a MAVLink 2 marker, a payload length > 0 and incompatibility flags 0 or 1
+# (signed), or a MAVLink 1 marker and a length > 0; or such a start cut off by the end of the buffer
+# (its header is still to come). Any other marker byte is garbage, skipped in C.
+_CANDIDATE = re.compile(rb"\xfd(?:[\x01-\xff](?:[\x00\x01]|\Z)|\Z)|\xfe(?:[\x01-\xff]|\Z)")
 
 
 class MavlinkLocalError(ValueError):
     """A message of ours could not be packed (our fault, not the peer's)."""
 
 
-def crc_x25(data: bytes | bytearray, crc_extra: int) -> int:
+# CRC-16/MCRF4XX: pymavlink's C implementation (fastcrc) when it has one; otherwise the standard
+# library's CRC-CCITT (binascii.crc_hqx, also C) on bit-reversed bytes, which is the same CRC
+# reflected (MCRF4XX = CCITT with input and output reflected; the init 0xFFFF is its own mirror).
+_BITREV = bytes(int(f"{b:08b}"[::-1], 2) for b in range(256))
+_EXTRA_BYTES = tuple(bytes((b,)) for b in range(256))
+
+
+def _mcrf4xx_hqx(data: bytes | bytearray | memoryview, crc: int = 0xFFFF) -> int:
+    r = binascii.crc_hqx(bytes(data).translate(_BITREV), (_BITREV[crc & 0xFF] << 8) | _BITREV[crc >> 8])
+    return (_BITREV[r & 0xFF] << 8) | _BITREV[r >> 8]
+
+
+_mcrf4xx = getattr(mavlink2, "mcrf4xx", None) or _mcrf4xx_hqx
+
+
+def crc_x25(data: bytes | bytearray | memoryview, crc_extra: int) -> int:
     """MAVLink's X.25 (CRC-16/MCRF4XX) over ``data`` followed by the CRC_EXTRA byte."""
-    c = mavlink2.x25crc(bytes(data))
-    c.accumulate(bytes((crc_extra,)))
-    return c.crc
+    return _mcrf4xx(_EXTRA_BYTES[crc_extra & 0xFF], _mcrf4xx(data, 0xFFFF))
 
 
 # ----------------------------------------------------------------------------- ESC messages
@@ -208,6 +245,8 @@ class LinkStatistics:
     unknown_id: int = 0  # frame starts with a message id the dialect does not know
     decode_errors: int = 0  # CRC-good frames pymavlink still refused
     drops: int = 0  # sum of sequence-number gaps, per (system, component)
+    candidates: int = 0  # start markers whose header was examined (parser work: at most one per byte in)
+    crc_bytes: int = 0  # bytes run through the CRC for candidates (parser work: at most 263 per candidate)
 
     @property
     def errors(self) -> int:
@@ -222,6 +261,7 @@ class LinkStatistics:
             "garbage_bytes": self.garbage_bytes, "bad_crc": self.bad_crc,
             "bad_length": self.bad_length, "unknown_id": self.unknown_id,
             "decode_errors": self.decode_errors, "drops": self.drops,
+            "candidates": self.candidates, "crc_bytes": self.crc_bytes,
         }
 
 
@@ -245,6 +285,7 @@ class MavlinkConnection:
         self._buf = bytearray()
         self._events: deque[Any] = deque()
         self._last_seq: dict[tuple[int, int], int] = {}
+        self._info: dict[int, tuple[int, bytes]] = {}  # msgid -> (largest payload, CRC_EXTRA byte)
         self.statistics = LinkStatistics()
 
     # ------------------------------------------------------------------ receiving
@@ -259,6 +300,22 @@ class MavlinkConnection:
         except Exception:  # pragma: no cover - defensive: a parser bug must not kill the link
             self.statistics.decode_errors += 1
             self._buf.clear()
+
+    def receive_datagram(self, data: bytes | bytearray | memoryview) -> None:
+        """Feed one whole datagram (UDP): MAVLink never splits a frame across datagrams, so what does
+        not complete a frame by the datagram's end is rejected and counted now, instead of waiting
+        for bytes of the next datagram (where a hostile tail would hold good frames back)."""
+        if self._buf:
+            self._buf.clear()  # cannot happen between datagrams; never join two of them
+        self.statistics.bytes_in += len(data)
+        if not data:
+            return
+        self._buf += data
+        try:
+            self._parse(final=True)
+        except Exception:  # pragma: no cover - defensive: a parser bug must not kill the link
+            self.statistics.decode_errors += 1
+        self._buf.clear()
 
     def next_event(self) -> Any | None:
         """The oldest decoded message, or None when there is none."""
@@ -281,58 +338,89 @@ class MavlinkConnection:
         self._events.clear()
         self._last_seq.clear()
 
-    def _parse(self) -> None:
-        buf, st, mmap = self._buf, self.statistics, self._map
+    def _frame_info(self, msgid: int) -> tuple[int, bytes] | None:
+        """(largest payload, CRC_EXTRA as one byte) of a known message id; None for an unknown one.
+
+        Known ids are cached (a few hundred); unknown ones are not, so hostile ids
+        cannot grow the cache.
+        """
+        info = self._info.get(msgid)
+        if info is None:
+            cls = self._map.get(msgid)
+            if cls is None:
+                return None
+            info = self._info[msgid] = (cls.unpacker.size, _EXTRA_BYTES[cls.crc_extra & 0xFF])
+        return info
+
+    def _parse(self, final: bool = False) -> None:
+        """Frame what is buffered. ``final``: no more bytes will follow (the end of a datagram), so a
+        frame start whose frame does not fit is rejected (``bad_length``) and the scan goes on."""
+        buf, st = self._buf, self.statistics
+        search, crc16, infos = _CANDIDATE.search, _mcrf4xx, self._info
         n = len(buf)
         i = 0
+        candidates = crc_bytes = garbage = bad_length = unknown = bad_crc = 0
         while i < n:
             b = buf[i]
-            if b != _STX_V2 and b != _STX_V1:
-                j2 = buf.find(b"\xfd", i)
-                j1 = buf.find(b"\xfe", i)
-                j = min(j for j in (j1, j2, n) if j >= 0)
-                st.garbage_bytes += j - i
-                i = j
-                continue
             avail = n - i
             if b == _STX_V2:
-                if avail < _HEADER_V2:
-                    break
-                plen, iflags = buf[i + 1], buf[i + 2]
-                if iflags & ~_IFLAG_SIGNED:
-                    st.bad_length += 1  # unknown incompatibility flag: cannot be a frame we understand
-                    i += 1
-                    continue
-                flen = _HEADER_V2 + plen + 2 + (_SIGNATURE_LEN if iflags & _IFLAG_SIGNED else 0)
-                msgid = buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16)
-                hlen = _HEADER_V2
+                plausible = avail < 3 or (buf[i + 1] != 0 and buf[i + 2] <= _IFLAG_SIGNED)
+            elif b == _STX_V1:
+                plausible = avail < 2 or buf[i + 1] != 0
             else:
-                if avail < _HEADER_V1:
-                    break
-                plen = buf[i + 1]
-                flen = _HEADER_V1 + plen + 2
-                msgid = buf[i + 5]
+                plausible = False
+            if not plausible:
+                # the next plausible frame start: the next byte if it is one (cheaper than a search),
+                # else found in C; every byte before it is garbage, including start markers whose
+                # next header bytes rule a frame out (_CANDIDATE)
+                j = i + 1
+                if j < n:
+                    c, left = buf[j], n - j
+                    if not ((c == _STX_V1 and (left < 2 or buf[j + 1] != 0)) or (c == _STX_V2 and (
+                            left < 3 or (buf[j + 1] != 0 and buf[j + 2] <= _IFLAG_SIGNED)))):
+                        found = search(buf, j)
+                        j = n if found is None else found.start()
+                garbage += j - i
+                i = j
+                continue
+            if b == _STX_V2:
+                hlen = _HEADER_V2
+                if avail >= hlen:
+                    plen = buf[i + 1]
+                    flen = _HEADER_V2 + plen + 2 + (_SIGNATURE_LEN if buf[i + 2] & _IFLAG_SIGNED else 0)
+                    msgid = buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16)
+            else:
                 hlen = _HEADER_V1
-            if avail < flen:
-                break  # wait for the frame's last byte
-            cls = mmap.get(msgid)
-            if cls is None:
-                st.unknown_id += 1
+                if avail >= hlen:
+                    plen = buf[i + 1]
+                    flen = _HEADER_V1 + plen + 2
+                    msgid = buf[i + 5]
+            if avail < hlen or avail < flen:
+                if not final:
+                    break  # wait for the frame's last byte
+                bad_length += 1  # the datagram ends inside it: no more bytes will come
                 i += 1
                 continue
-            if plen > cls.unpacker.size:
-                st.bad_length += 1
+            candidates += 1
+            info = infos.get(msgid)
+            if info is None:
+                info = self._frame_info(msgid)
+                if info is None:
+                    unknown += 1
+                    i += 1
+                    continue
+            if plen > info[0]:
+                bad_length += 1
                 i += 1
                 continue
             crc_end = i + hlen + plen
-            crc = buf[crc_end] | (buf[crc_end + 1] << 8)
-            if crc != crc_x25(buf[i + 1:crc_end], cls.crc_extra):
-                st.bad_crc += 1
+            crc_bytes += crc_end - i
+            if (buf[crc_end] | (buf[crc_end + 1] << 8)) != crc16(info[1], crc16(buf[i + 1:crc_end], 0xFFFF)):
+                bad_crc += 1
                 i += 1
                 continue
-            frame = buf[i:i + flen]
             try:
-                msg = self.mav.decode(frame)
+                msg = self.mav.decode(buf[i:i + flen])
             except Exception:
                 st.decode_errors += 1
                 i += 1
@@ -340,6 +428,12 @@ class MavlinkConnection:
             i += flen
             self._account_in(msg)
             self._events.append(msg)
+        st.candidates += candidates
+        st.crc_bytes += crc_bytes
+        st.garbage_bytes += garbage
+        st.bad_length += bad_length
+        st.unknown_id += unknown
+        st.bad_crc += bad_crc
         if i:
             del buf[:i]
 

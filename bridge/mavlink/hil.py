@@ -16,6 +16,10 @@ The handshake, as PX4 v1.13/v1.14 SITL expects (docs: ../shared/px4-interfaces.m
    HIL_STATE_QUATERNION, RAW_RPM, ESC_INFO, ESC_STATUS, BATTERY_STATUS, ODOMETRY);
    MAV_CMD_REQUEST_MESSAGE (512) sends one of them at the next step. Every other
    command gets MAV_RESULT_UNSUPPORTED, so no client waits for a retry timeout.
+   A parameter the command uses that is non-finite or out of range (an interval
+   above ``MAX_INTERVAL_US``, a message id we do not produce) is answered
+   MAV_RESULT_DENIED and counted (``commands_denied``); nothing from the peer
+   can raise.
 3. **Boot**: before the first HIL_ACTUATOR_CONTROLS, steps run freely (PX4
    needs ~125 sensor steps to boot before it answers) up to ``boot_steps``;
    then the core waits. It never invents motor commands and never zeroes them.
@@ -42,8 +46,9 @@ HIL_STATE_QUATERNION, RAW_RPM, ESC_STATUS, ESC_INFO, BATTERY_STATUS and
 ODOMETRY last (so a step's ODOMETRY closes it).
 
 Actuators. ``controls[0..n-1]`` are the n ESC inputs in [0, 1], motor i =
-``controls[i-1]`` (PX4's numbering = ours). NaN becomes 0, values outside
-[0, 1] are clamped; both are counted. ``mode & 128`` (armed) gates them: a
+``controls[i-1]`` (PX4's numbering = ours). A non-finite value (NaN, as PX4
+sends for a stopped output, or +-inf from a broken peer) becomes 0, never full
+thrust; finite values outside [0, 1] are clamped; both are counted. ``mode & 128`` (armed) gates them: a
 disarmed message sets ``set_actuators(0, armed=False)``. The simulator time
 of the first armed message with a non-zero motor output is kept as
 ``first_thrust_us`` (the take-off: ``sim_server``'s ``--wind-clock takeoff``
@@ -69,7 +74,7 @@ from .core import (
 )
 
 __all__ = ["HilConfig", "HilStatistics", "HilSimulatorCore", "FIELDS_ACCEL", "FIELDS_GYRO",
-           "FIELDS_MAG", "FIELDS_BARO", "STREAM_IDS"]
+           "FIELDS_MAG", "FIELDS_BARO", "STREAM_IDS", "MAX_INTERVAL_US"]
 
 # HIL_SENSOR fields_updated groups: PX4 takes a group only when all its bits are set.
 FIELDS_ACCEL = 1 | 2 | 4
@@ -94,6 +99,9 @@ _RESULT_ACCEPTED = mavlink2.MAV_RESULT_ACCEPTED
 _RESULT_DENIED = mavlink2.MAV_RESULT_DENIED
 _RESULT_UNSUPPORTED = mavlink2.MAV_RESULT_UNSUPPORTED
 _INT16_MAX = 32767
+# The longest stream interval a peer may ask for: PX4 keeps intervals in an int32 of microseconds.
+MAX_INTERVAL_US = 2**31 - 1
+_INF = float("inf")
 _NAN_COVARIANCE = [float("nan")] + [0.0] * 20  # MAVLink: NaN in the first element = covariance unknown
 
 
@@ -125,7 +133,11 @@ class HilConfig:
     esc_status_interval_us: int = 100_000
     esc_info_interval_us: int = 1_000_000
     battery_interval_us: int = 0  # BATTERY_STATUS (PX4 ignores it; the mock autopilot may ask)
-    odometry_interval_us: int = 4000  # ODOMETRY: float ground-truth pose (PX4 takes it as vision odometry)
+    odometry_interval_us: int = 4000  # ODOMETRY: float ground-truth pose
+    # ODOMETRY's estimator_type: PX4's simulator module publishes MOCAP as vehicle_mocap_odometry, which
+    # EKF2 v1.13 does not fuse, and VISION as vehicle_visual_odometry, which EKF2 fuses when its
+    # parameters ask for vision (bridge/px4/airframes, QUADLINK_EKF2_VISION)
+    odometry_estimator_type: int = mavlink2.MAV_ESTIMATOR_TYPE_MOCAP
     start_epoch_us: int = 1_700_000_000_000_000  # UTC of simulator time 0 (fixed: runs stay deterministic)
     mav_type: int = mavlink2.MAV_TYPE_GENERIC  # our HEARTBEAT: not a vehicle,
     mav_autopilot: int = mavlink2.MAV_AUTOPILOT_INVALID  # and not an autopilot (as jMAVSim)
@@ -133,14 +145,15 @@ class HilConfig:
     def __post_init__(self) -> None:
         ints = ("step_us", "boot_steps", "system_id", "component_id", "sensor_id", "heartbeat_interval_us",
                 "state_interval_us", "raw_rpm_interval_us", "esc_status_interval_us", "esc_info_interval_us",
-                "battery_interval_us", "odometry_interval_us", "start_epoch_us", "mav_type", "mav_autopilot")
+                "battery_interval_us", "odometry_interval_us", "start_epoch_us", "mav_type", "mav_autopilot",
+                "odometry_estimator_type")
         for name in ints:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ParamError(name, "an integer >= 0", v)
         if self.step_us == 0:
             raise ParamError("step_us", "an integer number of microseconds > 0", self.step_us)
-        for name in ("system_id", "component_id", "sensor_id", "mav_type", "mav_autopilot"):
+        for name in ("system_id", "component_id", "sensor_id", "mav_type", "mav_autopilot", "odometry_estimator_type"):
             if getattr(self, name) > 255:
                 raise ParamError(name, "an integer in 0..255", getattr(self, name))
 
@@ -172,10 +185,11 @@ class HilStatistics:
     actuator_messages: int = 0
     stale_actuator_messages: int = 0  # replies to an older HIL_SENSOR (no step granted)
     disarmed_actuator_messages: int = 0
-    nan_controls: int = 0  # motor channel values that were NaN (set to 0)
+    nan_controls: int = 0  # motor channel values that were not finite (NaN, +-inf: set to 0)
     clamped_controls: int = 0  # motor channel values outside [0, 1] (clamped)
     heartbeats_received: int = 0
     commands_received: int = 0
+    commands_denied: int = 0  # a used parameter non-finite or out of range (MAV_RESULT_DENIED)
     hil_sensor_sent: int = 0
     hil_gps_sent: int = 0
     boot_bound_reached: bool = False  # the autopilot never answered within boot_steps
@@ -183,6 +197,9 @@ class HilStatistics:
     connects: int = 0
     disconnects: int = 0
     first_thrust_us: int | None = None  # simulator time of the first armed, non-zero motor output
+    # HIL_ACTUATOR_CONTROLS.time_usec minus the simulator's time at its arrival, last seen: 0 in lockstep,
+    # the autopilot's clock offset without it (PX4 nolockstep stamps its host monotonic clock)
+    autopilot_clock_offset_us: int | None = None
 
     def as_dict(self) -> dict[str, Any]:
         return {f: getattr(self, f) for f in self.__slots__}  # type: ignore[attr-defined]
@@ -303,12 +320,14 @@ class HilSimulatorCore:
         st.actuator_messages += 1
         self.autopilot_seen = True
         st.autopilot_lockstep_flag = bool(msg.flags & 1)
+        if msg.time_usec:
+            st.autopilot_clock_offset_us = int(msg.time_usec) - int(self.sim.t_us)
         armed = bool(msg.mode & _MODE_FLAG_ARMED)
         controls, u = msg.controls, self._u
         nan = clamped = 0
         for k in range(self.n_motors):
             v = controls[k] if k < len(controls) else 0.0
-            if v != v:
+            if v != v or v == _INF or v == -_INF:
                 nan += 1
                 v = 0.0
             elif v < 0.0:
@@ -348,19 +367,23 @@ class HilSimulatorCore:
                 result = _RESULT_ACCEPTED
             else:
                 result = _RESULT_DENIED
+        if result == _RESULT_DENIED:
+            self.statistics.commands_denied += 1
         ack = mavlink2.MAVLink_command_ack_message(cmd, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
         self._out.append(self.conn.send(ack))
 
     def _set_interval(self, param1: float, param2: float) -> int:
         s = self._stream_by_id.get(_as_msg_id(param1))
-        if s is None or param2 != param2:
+        if s is None:
             return _RESULT_DENIED  # not a stream we produce (HIL_SENSOR/HIL_GPS follow the sensors)
+        if not math.isfinite(param2) or param2 > MAX_INTERVAL_US:
+            return _RESULT_DENIED  # NaN, +-inf or beyond PX4's int32 microseconds: not an interval
         if param2 < 0:
             s.interval_us = 0  # -1: disable
         elif param2 == 0:
             s.interval_us = self.config.default_interval_us(s.msg_id)
         else:
-            s.interval_us = int(round(param2))
+            s.interval_us = max(1, int(round(param2)))  # a fraction of a microsecond is "every step", not "off"
         s.next_due_us = self.sim.t_us
         return _RESULT_ACCEPTED
 
@@ -556,7 +579,7 @@ class HilSimulatorCore:
             [float(qn[0]), float(qn[1]), float(qn[2]), float(qn[3])],
             float(vb[0]), -float(vb[1]), -float(vb[2]),
             float(w[0]), -float(w[1]), -float(w[2]),
-            _NAN_COVARIANCE, _NAN_COVARIANCE, 0, mavlink2.MAV_ESTIMATOR_TYPE_MOCAP, 100)
+            _NAN_COVARIANCE, _NAN_COVARIANCE, 0, self.config.odometry_estimator_type, 100)
 
     def _state_quaternion(self, t: int, tr: Any) -> Any:
         q = units.q_ned_frd_from_q_enu_flu(tr.quaternion)
