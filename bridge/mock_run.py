@@ -334,6 +334,14 @@ def _link_stats(out: Path, step_us: int) -> dict[str, Any]:
         hil["steps"] = steps
         hil["step_round_trip_ms_mean"] = ms(sim["wall_time_s"] * 1e6 / steps) if steps else None
         hil["stale_actuator_messages"] = (sim.get("hil") or {}).get("stale_actuator_messages")
+        tm = sim.get("timing") or {}
+        if tm and sim.get("wall_time_s"):
+            # the autopilot's (PX4's) share of the wall time: sensors out -> its answer; the simulator's own
+            wall = float(sim["wall_time_s"])
+            hil["autopilot_share_of_wall"] = tm.get("autopilot_answer_wait_s", 0.0) / wall
+            hil["simulator_share_of_wall"] = tm.get("simulator_compute_s", 0.0) / wall
+            hil["autopilot_answer_mean_ms"] = tm.get("autopilot_answer_mean_ms")
+            hil["simulator_step_mean_ms"] = tm.get("simulator_step_mean_ms")
     api_ends = {"autopilot": end(ap_links.get("mavlink0")), "companion": end((off or {}).get("link"))}
     api: dict[str, Any] = {**totals(api_ends), "ends": api_ends}
     st = (off or {}).get("statistics") or {}

@@ -123,11 +123,15 @@ class HilRunResult:
     link: dict[str, Any]
     transport: dict[str, Any]
     crashed: bool
+    # where the wall time went: the simulator's own work per step (physics, sensors, encoding, truth log)
+    # and the wait from a step's sensors going out to the autopilot's answer (PX4's share of a lockstep step)
+    timing: dict[str, float] | None = None
 
     def as_dict(self) -> dict[str, Any]:
         return {
             "reason": self.reason, "sim_time_s": self.sim_time_us * 1e-6, "wall_time_s": self.wall_time_s,
             "crashed": self.crashed, "hil": self.hil, "link": self.link, "transport": self.transport,
+            "timing": self.timing,
         }
 
 
@@ -156,6 +160,9 @@ def serve_hil(
     waiting_said: str | None = None
     flag_warned = False
     step_us = core.config.step_us
+    compute_s = answer_wait_s = 0.0
+    answered = 0
+    t_sent: float | None = None  # when the last step's sensors went out, until the answer makes us ready
     while True:
         if stop():
             reason = "stopped"
@@ -186,12 +193,22 @@ def serve_hil(
             reason = "disconnected"
             transport.send(core.data_to_send())
             break
-        if core.ready_to_step() and pacer.wait_s() == 0.0:
+        ready = core.ready_to_step()
+        if ready and t_sent is not None:
+            answer_wait_s += time.monotonic() - t_sent
+            answered += 1
+            t_sent = None
+        if ready and pacer.wait_s() == 0.0:
+            c0 = time.monotonic()
             core.step()
             if on_step is not None:
                 on_step()
             pacer.stepped(step_us)
             waiting_said = None
+            transport.send(core.data_to_send())
+            t_sent = time.monotonic()
+            compute_s += t_sent - c0
+            continue
         else:
             why = core.waiting_for
             if why is not None and why != waiting_said and why != "actuators":
@@ -204,6 +221,10 @@ def serve_hil(
         reason=reason, sim_time_us=sim.t_us - t_start, wall_time_s=time.monotonic() - wall0,
         hil=core.statistics.as_dict(), link=core.conn.statistics.as_dict(),
         transport=transport.statistics.as_dict(), crashed=bool(getattr(sim.truth, "crashed", False)),
+        timing={"simulator_compute_s": compute_s, "autopilot_answer_wait_s": answer_wait_s,
+                "answered_steps": answered,
+                "autopilot_answer_mean_ms": 1e3 * answer_wait_s / answered if answered else None,
+                "simulator_step_mean_ms": 1e3 * compute_s / max(core.statistics.steps, 1)},
     )
 
 
