@@ -25,6 +25,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -116,12 +117,14 @@ def test_mock_and_px4_agree_on_the_rates_path(tmp_path: Path) -> None:
 
 
 @needs_px4
-def test_px4s_own_takeoff_on_quadlinks_simulator_climbs_to_2_5_m_and_holds(tmp_path: Path) -> None:
+@pytest.mark.parametrize("version", ["v1.13", "v1.15"])
+def test_px4s_own_takeoff_on_quadlinks_simulator_climbs_to_2_5_m_and_holds(tmp_path: Path, version: str) -> None:
     from pymavlink import mavutil
 
+    from bridge.logging import read_log
     from bridge.px4_sitl import Px4Process
 
-    px4 = Px4Process(LAUNCHER, tmp_path, instance=6)
+    px4 = Px4Process(LAUNCHER, tmp_path, instance=6 if version == "v1.13" else 8, version=version)
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     truth = tmp_path / "truth.csv"
     sim = subprocess.Popen([sys.executable, "-m", "bridge.cli", "sim", "scenarios/hover.yaml", "--hil",
@@ -130,6 +133,7 @@ def test_px4s_own_takeoff_on_quadlinks_simulator_climbs_to_2_5_m_and_holds(tmp_p
                            cwd=ROOT, env=env, stdout=open(tmp_path / "sim.out", "w"), stderr=subprocess.STDOUT)
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{px4.ports.offboard_udp}", source_system=255)
     z: list[float] = []
+    t_last_us = 0
     try:
         px4.start()
         assert gcs.wait_heartbeat(timeout=30), "no PX4 heartbeat"
@@ -153,6 +157,7 @@ def test_px4s_own_takeoff_on_quadlinks_simulator_climbs_to_2_5_m_and_holds(tmp_p
                     phase = "takeoff"
             elif msg.get_type() == "LOCAL_POSITION_NED" and phase == "takeoff":
                 z.append(-msg.z)
+                t_last_us = int(msg.time_boot_ms) * 1000  # lockstep: PX4's clock is the simulator's
                 if len(z) > 400:
                     break
             elif msg.get_type() == "COMMAND_ACK" and msg.command == 400 and msg.result != 0 and phase == "arming":
@@ -167,5 +172,10 @@ def test_px4s_own_takeoff_on_quadlinks_simulator_climbs_to_2_5_m_and_holds(tmp_p
             sim.kill()
     assert len(z) > 400, f"PX4 did not take off (phase {phase}); {px4.console_text()[-1500:]}"
     hold = z[-100:]
-    print(f"\nPX4 v1.13 AUTO take-off: local z {min(hold):.3f}..{max(hold):.3f} m over the last 100 samples")
+    tr = read_log(truth)
+    k = int(np.searchsorted(tr["time_usec"], t_last_us))
+    z_true = float(tr["z_m"][min(k, len(tr["z_m"]) - 1)])
+    print(f"\nPX4 {version} AUTO take-off to 2.5 m: PX4's local z {min(hold):.3f}..{max(hold):.3f} m over its last "
+          f"100 samples; the simulator's truth {z_true:.3f} m at the last one (PX4's estimate {z[-1]:.3f} m)")
     assert 2.2 < sum(hold) / len(hold) < 2.8 and max(hold) - min(hold) < 0.2
+    assert abs(z_true - z[-1]) < 0.3  # EKF2's height (baro/GPS) against the truth
