@@ -351,6 +351,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="do not print the autopilot's STATUSTEXTs")
 
 
+# EKF2 on GPS, baro and mag (PX4 v1.13.3, quadlink's simulator, paper_px4 flight): the estimate minus
+# the truth had means of 2, 8 and -9 cm and standard deviations of 4, 6 and 0.4 cm in x, y, z.
+EKF2_GPS_BARO_BIAS_STD_M = (0.06, 0.08, 0.08)
+
+
 def _config_from_args(args: argparse.Namespace) -> tuple[AutopilotConfig, Any]:
     params = []
     for item in args.param:
@@ -374,6 +379,11 @@ def _config_from_args(args: argparse.Namespace) -> tuple[AutopilotConfig, Any]:
         scenario = load_scenario(args.scenario, list(args.overrides))
         nominal = scenario.vehicle  # the nominal model (the mock's controller never sees the plant's)
         esc_mode = scenario.esc.mode
+        if scenario.controller.state_source == "ekf2" and est.kind == "groundtruth":
+            # PX4's EKF2 without vision: its estimate error as measured against PX4 v1.13.3 (docs/px4.md)
+            from dataclasses import replace
+
+            est = replace(est, position_bias_std_m=EKF2_GPS_BARO_BIAS_STD_M, position_bias_tau_s=20.0)
     links = ("onboard",) + (("normal",) if args.gcs else ())
     cfg = AutopilotConfig(system_id=args.sysid, airframe=args.airframe, lockstep=not args.free_run,
                           companion_lockstep=not args.no_companion_lockstep, estimator=est, links=links,

@@ -63,6 +63,11 @@ class EstimatorConfig:
     velocity_noise_m_s: float = 0.0
     attitude_noise_rad: float = 0.0
     rate_noise_rad_s: float = 0.0
+    # An EKF2-like position error on top: a first-order Gauss-Markov bias per axis (world x, y, z),
+    # stationary from the start (EKF2 initialises off the truth too). PX4 v1.13's EKF2 on GPS, baro
+    # and mag here was 2-9 cm off the truth, nearly constant over a 20 s flight (docs/px4.md).
+    position_bias_std_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    position_bias_tau_s: float = 30.0
     prefer_odometry: bool = True  # take position/velocity from the simulator's ODOMETRY when it sends it
     dequantize_gain: float = 0.05  # per truth sample; 0 = off (see GroundTruthEstimator)
     # complementary filter
@@ -87,6 +92,11 @@ class EstimatorConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name}: expected a finite number >= 0, found {v!r}")
+        if not (len(self.position_bias_std_m) == 3 and all(math.isfinite(v) and v >= 0
+                                                           for v in self.position_bias_std_m)):
+            raise ValueError(f"position_bias_std_m: expected 3 finite numbers >= 0, found {self.position_bias_std_m!r}")
+        if not (math.isfinite(self.position_bias_tau_s) and self.position_bias_tau_s > 0):
+            raise ValueError(f"position_bias_tau_s: expected a time > 0, found {self.position_bias_tau_s!r}")
         for name in ("gps_position_gain", "gps_velocity_gain", "dequantize_gain"):
             v = getattr(self, name)
             if not (0.0 <= v <= 1.0):
@@ -210,8 +220,12 @@ class GroundTruthEstimator(Estimator):
         self._queue: deque[_TruthSample] = deque()
         self._odom: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # t_us -> (pos ENU local, vel ENU)
         self._odom_origin: np.ndarray | None = None
+        self._bias: np.ndarray | None = None  # the EKF2-like position bias (position_bias_std_m)
+        self._bias_t = 0
 
     def reset(self) -> None:
+        self._bias = None
+        self._bias_t = 0
         super().reset()
         self._queue.clear()
         self._odom.clear()
@@ -302,6 +316,8 @@ class GroundTruthEstimator(Estimator):
         pos, vel, q, rates = pick.position_m, pick.velocity_m_s, pick.quaternion, pick.body_rates_rad_s
         if cfg.position_noise_m > 0:
             pos = pos + rng.normal(0.0, cfg.position_noise_m, 3)
+        if any(cfg.position_bias_std_m):
+            pos = pos + self._position_bias(pick.t_us)
         if cfg.velocity_noise_m_s > 0:
             vel = vel + rng.normal(0.0, cfg.velocity_noise_m_s, 3)
         if cfg.attitude_noise_rad > 0:
@@ -316,6 +332,21 @@ class GroundTruthEstimator(Estimator):
         est.body_rates_rad_s[:] = rates
         est.attitude_valid = est.position_valid = True
         return est
+
+
+    def _position_bias(self, t_us: int) -> np.ndarray:
+        """The Gauss-Markov bias at t_us (exact discretisation: b = a b + sqrt(1 - a^2) sigma n)."""
+        std = np.asarray(self.config.position_bias_std_m, dtype=float)
+        b, t0 = self._bias, self._bias_t
+        if b is None:
+            b = self.rng.normal(0.0, 1.0, 3) * std
+        elif t_us > t0:
+            a = math.exp(-(t_us - t0) * 1e-6 / self.config.position_bias_tau_s)
+            b = a * b + math.sqrt(1.0 - a * a) * self.rng.normal(0.0, 1.0, 3) * std
+        else:
+            return b
+        self._bias, self._bias_t = b, t_us
+        return b
 
 
 class ComplementaryFilter(Estimator):
