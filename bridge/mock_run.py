@@ -373,43 +373,76 @@ def clock_offset_us(truth: dict[str, np.ndarray]) -> float:
 
 
 def _join_logs(scenario: Scenario, out: Path, control_rate_hz: float) -> bool:
-    """Join the simulator's truth and the companion's steps into ``log.csv``; True if the vehicle crashed."""
+    """Join the simulator's truth and the companion's steps into ``log.csv``; True if the vehicle crashed.
+
+    The columns are an in-process run's (bridge.runner): the standard ones, the controller's telemetry
+    (``ctl_`` where a name is also a standard column), the true channel variations delta_c and the ESC
+    law's estimators, so that the same figures are drawn. delta_c is what the estimator integrates: the
+    mean true acceleration over the companion's next step minus the controller's model acceleration.
+    """
+    from .runner import CHANNELS
+    from .truthlog import motor_estimator_columns
+
     n = scenario.plant.airframe.n_rotors
-    cols = list(standard_columns(n))
+    std = list(standard_columns(n))
+    truth = read_log(out / "sim_truth.csv") if (out / "sim_truth.csv").exists() else {}
+    comp = read_log(out / "offboard.csv") if (out / "offboard.csv").exists() else {}
+    known = set(std) | {"time_usec", "sp_0", "sp_1", "sp_2", "sp_3", "saturated", "u_1", "u_2", "u_3", "u_4",
+                        "vx_ref_m_s", "vy_ref_m_s", "vz_ref_m_s", "psi_ref_rad"}
+    tel = [c for c in comp if c not in known]  # the controller's telemetry, as the companion logged it
+    tel_cols = [f"ctl_{c}" if c in std else c for c in tel]
+    model = [f"model_acc_{c}" for c in CHANNELS]
+    delta_cols = [f"delta_{c}" for c in CHANNELS] if all(m in comp for m in model) else []
+    motor_cols = [c for c in motor_estimator_columns(n) if c in truth]
+    cols = std + tel_cols + delta_cols + motor_cols
     writer = LogWriter(out / "log.csv", cols)
     crashed = False
     try:
-        truth = read_log(out / "sim_truth.csv") if (out / "sim_truth.csv").exists() else {}
-        comp = read_log(out / "offboard.csv") if (out / "offboard.csv").exists() else {}
         if not truth or not comp or len(comp.get("t_s", ())) == 0 or len(truth.get("time_usec", ())) == 0:
             return bool(truth and len(truth.get("crashed", ())) and truth["crashed"].max() > 0)
         crashed = bool(truth["crashed"].max() > 0)
-        flying = (comp["t_s"] >= -1e-9) & (comp["t_s"] <= scenario.duration_s + 1e-9)
+        flying = np.flatnonzero((comp["t_s"] >= -1e-9) & (comp["t_s"] <= scenario.duration_s + 1e-9))
         t_truth = truth["time_usec"]
         offset = clock_offset_us(truth)
         omega_max = scenario.vehicle.motor.omega_max_rad_s
         idx = {c: i for i, c in enumerate(cols)}
+        # The truth the companion's measurement came from: the HIL step at its time_usec.
+        js = np.searchsorted(t_truth, comp["time_usec"][flying] - offset, side="right") - 1
+        vel6 = np.column_stack([truth[c] for c in ("vx_m_s", "vy_m_s", "vz_m_s", "p_rad_s", "q_rad_s", "r_rad_s")])
         row = np.full(len(cols), np.nan)
-        for k in np.flatnonzero(flying):
-            # The truth the companion's measurement came from: the HIL step at its time_usec.
-            j = int(np.searchsorted(t_truth, comp["time_usec"][k] - offset, side="right")) - 1
+        from_truth = [(idx[c], c) for c in std + motor_cols if c in truth and c != "time_usec"]
+        for pos, k in enumerate(flying):
+            j = int(js[pos])
             if j < 0:
                 continue
             row[:] = np.nan
             row[0] = comp["t_s"][k]
-            for c in cols:
-                if c in truth and c not in ("time_usec",):
-                    row[idx[c]] = truth[c][j]
+            for i, c in from_truth:
+                row[i] = truth[c][j]
             for a in ("x", "y", "z"):
                 row[idx[f"{a}_ref_m"]] = comp[f"{a}_ref_m"][k]
                 row[idx[f"e{a}_m"]] = row[idx[f"{a}_m"]] - comp[f"{a}_ref_m"][k]
+                if f"v{a}_ref_m_s" in comp:
+                    row[idx[f"v{a}_ref_m_s"]] = comp[f"v{a}_ref_m_s"][k]
+            if "psi_ref_rad" in comp:
+                row[idx["psi_ref_rad"]] = comp["psi_ref_rad"][k]
+            for c in ("phi_d_rad", "theta_d_rad"):
+                if c in comp:
+                    row[idx[c]] = comp[c][k]
             for c in ("U1_N", "U2_N", "U3_N", "U4_N_m"):
                 row[idx[c]] = comp[c][k]
+            for c, name in zip(tel, tel_cols):
+                row[idx[name]] = comp[c][k]
             for i in range(1, n + 1):
                 u = comp.get(f"u_{i}")
                 if u is not None:
                     row[idx[f"omega_ref_{i}_rad_s"]] = u[k] * omega_max
                     row[idx[f"sat_motor_{i}"]] = 1.0 if (u[k] <= 0.0 or u[k] >= 1.0) else 0.0
+            if delta_cols and pos + 1 < len(flying) and js[pos + 1] > j:
+                j2 = int(js[pos + 1])
+                acc = (vel6[j2] - vel6[j]) / ((t_truth[j2] - t_truth[j]) * 1e-6)
+                for ch, (dc, mc) in enumerate(zip(delta_cols, model)):
+                    row[idx[dc]] = acc[ch] - comp[mc][k]
             writer.write_row(row)
     finally:
         writer.close()

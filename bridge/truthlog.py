@@ -10,13 +10,26 @@ asked and sent, and ``bridge.mock_run`` joins the two on the HIL clock
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
 from .logging import LogWriter
 
 
-def truth_columns(n: int) -> list[str]:
+MOTOR_ESTIMATOR_NAMES = ("xi_omega1", "xi_omega2", "xi_i1", "xi_i2", "e_omega", "e_i", "delta_omega", "delta_i")
+
+
+def motor_estimator_columns(n: int) -> list[str]:
+    """The ESC law's estimator states, errors and the true variations (Figs. 13-14), as bridge.runner logs them."""
+    return [f"{name}_{k}" for name in MOTOR_ESTIMATOR_NAMES for k in range(1, n + 1)]
+
+
+def truth_columns(n: int, esc_estimators: bool = False) -> list[str]:
+    return _base_columns(n) + (motor_estimator_columns(n) if esc_estimators else [])
+
+
+def _base_columns(n: int) -> list[str]:
     m = range(1, n + 1)
     return (["time_usec", "x_m", "y_m", "z_m", "vx_m_s", "vy_m_s", "vz_m_s", "phi_rad", "theta_rad", "psi_rad",
              "p_rad_s", "q_rad_s", "r_rad_s"]
@@ -35,11 +48,19 @@ class TruthLog:
     companion's log stamped on the autopilot's clock to this one.
     """
 
-    def __init__(self, path: str, sim, clock_offset: Callable[[], int | None] = lambda: None) -> None:
+    def __init__(self, path: str, sim, clock_offset: Callable[[], int | None] = lambda: None,
+                 scenario: Any = None) -> None:
         self.sim = sim
         self.clock_offset = clock_offset
         self.n = sim.n
-        self.writer = LogWriter(path, truth_columns(self.n))
+        esc = getattr(sim, "esc_law", None)
+        # with the scenario, the ESC law's estimators and the true motor variations (its delta model)
+        self._deltas = None
+        if scenario is not None and esc is not None and hasattr(esc, "xi_omega"):
+            from .runner import _DeltaModel
+
+            self._deltas = _DeltaModel(scenario)
+        self.writer = LogWriter(path, truth_columns(self.n, self._deltas is not None))
         self._row = np.zeros(len(self.writer.columns))
 
     def write(self) -> None:
@@ -65,6 +86,12 @@ class TruthLog:
         row[k + n + 1] = 1.0 if tr.crashed else 0.0
         off = self.clock_offset()
         row[k + n + 2] = float("nan") if off is None else off
+        if self._deltas is not None:
+            esc, b = self.sim.esc_law, k + n + 3
+            d_w, d_i = self._deltas.motor(tr.rotor_speed_rad_s, tr.motor_current_A, tr.motor_voltage_V)
+            xw, xi = esc.xi_omega, esc.xi_current
+            row[b:b + 8 * n] = np.concatenate((xw[0], xw[1], xi[0], xi[1], tr.rotor_speed_rad_s - tr.omega_ref_rad_s,
+                                               tr.motor_current_A - tr.current_ref_A, d_w, d_i))
         self.writer.write_row(row)
 
     def close(self) -> None:

@@ -955,17 +955,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="write the run's result, counters and MAVLink link statistics as JSON")
 
 
-def _open_log(path: str) -> tuple[Callable[[StepRecord], None], Callable[[], None]]:
+def _open_log(path: str, controller: Any = None) -> tuple[Callable[[StepRecord], None], Callable[[], None]]:
+    """The companion's step log: what it measured, asked and sent, and the controller's telemetry
+    (estimator states, tilt references, model accelerations) at that step, for the run's figures."""
     f = open(path, "w", encoding="utf-8")
     cols = ["t_s", "time_usec", "x_m", "y_m", "z_m", "x_ref_m", "y_ref_m", "z_ref_m", "vx_m_s", "vy_m_s", "vz_m_s",
             "phi_rad", "theta_rad", "psi_rad", "p_rad_s", "q_rad_s", "r_rad_s", "U1_N", "U2_N", "U3_N", "U4_N_m",
-            "u_1", "u_2", "u_3", "u_4", "sp_0", "sp_1", "sp_2", "sp_3", "saturated"]
-    f.write(",".join(cols) + "\n")
+            "u_1", "u_2", "u_3", "u_4", "sp_0", "sp_1", "sp_2", "sp_3", "saturated",
+            "vx_ref_m_s", "vy_ref_m_s", "vz_ref_m_s", "psi_ref_rad"]
+    tel_names = tuple(controller.telemetry_names()) if hasattr(controller, "telemetry_names") else ()
+    tel_keep = [i for i, n in enumerate(tel_names) if n not in cols]
+    f.write(",".join(cols + [tel_names[i] for i in tel_keep]) + "\n")
 
     def write(r: StepRecord) -> None:
         mm, ref, c = r.measurement, r.reference, r.command
         vals = [r.t_s, r.time_usec, *mm.position_m, *ref.position_m, *mm.velocity_m_s, *mm.euler_rad,
-                *mm.body_rates_rad_s, *c.U, *list(c.u)[:4], *r.setpoint, int(bool(np.any(c.saturated)))]
+                *mm.body_rates_rad_s, *c.U, *list(c.u)[:4], *r.setpoint, int(bool(np.any(c.saturated))),
+                *ref.velocity_m_s, float(ref.yaw_rad)]
+        if tel_keep:
+            tel = controller.telemetry()
+            vals += [float(tel[i]) for i in tel_keep]
         f.write(",".join(f"{v:.9g}" if isinstance(v, float) else str(v) for v in vals) + "\n")
 
     return write, f.close
@@ -1003,7 +1012,7 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
                          use_rotor_speeds=not args.no_rotor_speeds, land=args.land)
     on_step, close = (None, lambda: None)
     if args.log:
-        on_step, close = _open_log(args.log)
+        on_step, close = _open_log(args.log, controller)
     core = OffboardCompanion(cfg, controller, reference, scenario.vehicle, time.monotonic_ns() // 1000, on_step)
     stop_flag = threading.Event()
     old: dict[int, Any] = {}

@@ -327,7 +327,7 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
     if args.log:
         from bridge.truthlog import TruthLog
 
-        truth_log = TruthLog(args.log, sim, lambda: core.statistics.autopilot_clock_offset_us)
+        truth_log = TruthLog(args.log, sim, lambda: core.statistics.autopilot_clock_offset_us, scenario)
     try:
         result = serve_hil(core, transport, speed=args.speed, duration_us=duration_us,
                            stop=lambda: stop_flag.is_set() or (stop is not None and stop()),
