@@ -3,7 +3,7 @@
     quadlink run SCENARIO [--controller NAME] [--out DIR] [--seed N] [--set key.path=value ...] [--mode inprocess]
     quadlink validate SCENARIO [--set ...]
     quadlink compare SCENARIO --controllers robust,nominal,px4_pid [--out DIR] [--seed N] [--set ...]
-    quadlink sim | autopilot | offboard ...   (MAVLink programs, see their --help)
+    quadlink sim | autopilot | offboard | proxy ...   (MAVLink programs, see their --help)
     quadlink bench                              (speed ratios measured side by side)
 
 Exit codes: 0 every expectation holds, 1 the run completed but an expectation
@@ -53,9 +53,9 @@ def _parser() -> argparse.ArgumentParser:
                      help="px4 mode: PX4 v1.15 (lockstep; rates interface only)")
     run.add_argument("--px4-instance", type=int, default=None, metavar="N",
                      help="px4 mode: PX4 instance (ports 4560+N, 14540+N); default a free one, or 0 when attaching")
-    run.add_argument("--sim-speed", type=float, default=1.0, metavar="X",
-                     help="px4 mode, lockstep: simulated time per wall time (default 1; 0 = as fast as PX4 goes, "
-                          "which makes the companion's latency X times longer in vehicle time)")
+    run.add_argument("--sim-speed", type=float, default=0.0, metavar="X",
+                     help="px4 mode, lockstep: simulated time per wall time (default 0: as fast as PX4 and the "
+                          "companion go; the simulator waits for the companion's answers either way)")
     run.add_argument("--mixer", choices=("quad_x", "quad_w"), default="quad_x",
                      help="px4 mode, actuators interface: the mixer of the attached PX4's airframe "
                           "(quad_x: quadlink's airframe; quad_w: PX4's iris)")
@@ -68,7 +68,7 @@ def _parser() -> argparse.ArgumentParser:
                       help="comma-separated controllers (default robust,nominal,px4_pid)")
     cmp_.add_argument("--out", help="output directory (default runs/compare-<scenario>-<timestamp>)")
     cmp_.add_argument("--no-progress", action="store_true")
-    for name in ("sim", "autopilot", "offboard"):
+    for name in ("sim", "autopilot", "offboard", "proxy"):
         sub.add_parser(name, help=f"MAVLink {name} program (quadlink {name} --help)", add_help=False)
     sub.add_parser("bench", help="benchmark: speed ratios measured side by side", add_help=False)
     return ap
@@ -90,7 +90,7 @@ def _load(args: argparse.Namespace):
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] in ("sim", "autopilot", "offboard", "bench"):
+    if argv and argv[0] in ("sim", "autopilot", "offboard", "proxy", "bench"):
         return _delegate(argv[0], argv[1:])
     args = _parser().parse_args(argv)
     from .scenario import ScenarioError
@@ -169,6 +169,8 @@ def _delegate(command: str, argv: list[str]) -> int:
         from .mavlink.sim_server import cli_main
     elif command == "autopilot":
         from .mavlink.autopilot_server import cli_main
+    elif command == "proxy":
+        from .mavlink.proxy import cli_main
     else:
         from .mavlink.offboard import cli_main
     return cli_main(argv)

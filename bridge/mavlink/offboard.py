@@ -308,6 +308,11 @@ class OffboardCompanion:
         return self.phase in ("done", "aborted")
 
     @property
+    def last_odometry_us(self) -> int | None:
+        """Vehicle time of the newest ODOMETRY received (and answered): the companion's progress."""
+        return self._last_odom_t
+
+    @property
     def autopilot_mode(self) -> tuple[int, int]:
         cm = self._ap_custom_mode
         return (cm >> 16) & 0xFF, (cm >> 24) & 0xFF
@@ -863,12 +868,18 @@ def _clip(x: float, lo: float, hi: float) -> float:
 
 # ----------------------------------------------------------------------------- transport
 def serve_offboard(core: OffboardCompanion, listen: tuple[str, int], *, stop: Callable[[], bool] = lambda: False,
-                   timeout_s: float | None = None, log: Callable[[str], None] | None = None) -> str:
+                   timeout_s: float | None = None, log: Callable[[str], None] | None = None,
+                   gate: tuple[str, int] | None = None) -> str:
     """Run the companion on a UDP socket bound to ``listen`` (as MAVSDK's udpin://) until done/stop/timeout.
 
-    Returns the final phase. Replies go to the address of the last datagram received.
+    Returns the final phase. Replies go to the address of the last datagram received. ``gate``: after
+    each ODOMETRY answered, its vehicle time (8 bytes, little-endian µs) goes to this address, the
+    simulator's companion gate (``quadlink sim --companion-gate``), which holds a lockstep PX4 until
+    the companion has caught up: PX4's lockstep does not wait for a companion by itself.
     """
     say = log or (lambda _m: None)
+    gate_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM) if gate is not None else None
+    gate_sent = -1
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(listen)
     sock.setblocking(False)
@@ -905,6 +916,13 @@ def serve_offboard(core: OffboardCompanion, listen: tuple[str, int], *, stop: Ca
                             sock.sendto(out, peer)
                         except OSError:
                             pass
+                    answered = core.last_odometry_us
+                    if gate_sock is not None and answered is not None and answered != gate_sent:
+                        gate_sent = answered
+                        try:
+                            gate_sock.sendto(int(answered).to_bytes(8, "little", signed=True), gate)
+                        except OSError:
+                            pass
             n = now_us()
             timer = core.get_timer()
             if timer is not None and n >= timer:
@@ -931,6 +949,8 @@ def serve_offboard(core: OffboardCompanion, listen: tuple[str, int], *, stop: Ca
     finally:
         sel.close()
         sock.close()
+        if gate_sock is not None:
+            gate_sock.close()
     return core.phase
 
 
@@ -950,6 +970,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                    help="override a scenario value (repeatable)")
     p.add_argument("--timeout", type=float, default=None, metavar="S", help="give up after S wall seconds")
+    p.add_argument("--gate", default=None, metavar="URL",
+                   help="udp://127.0.0.1:PORT of the simulator's companion gate (quadlink sim --companion-gate)")
     p.add_argument("--log", default=None, metavar="PATH", help="CSV of every control step (companion view)")
     p.add_argument("--stats", default=None, metavar="PATH",
                    help="write the run's result, counters and MAVLink link statistics as JSON")
@@ -1021,9 +1043,13 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
             old[sig] = signal.signal(sig, lambda *_: stop_flag.set())
     say(f"{scenario.name}: listening on udp://{ep.host}:{ep.port} ({args.interface}, {args.rate:g} Hz)")
     try:
+        gate = None
+        if args.gate:
+            g = parse_endpoint(args.gate, 0)
+            gate = (g.host, g.port)
         phase = serve_offboard(core, (ep.host, ep.port),
                                stop=lambda: stop_flag.is_set() or (stop is not None and stop()),
-                               timeout_s=args.timeout, log=say)
+                               timeout_s=args.timeout, log=say, gate=gate)
     except OSError as e:
         say(f"cannot listen on {ep.url()}: {e}")
         return 1

@@ -25,6 +25,18 @@ is the take-off (the autopilot's boot and the companion's arming take the
 first second or so of simulator time). ``--wind-clock sim`` (default) keeps
 ``wind(t)``.
 
+One autopilot at a time: while one is connected, another connection is
+refused at once and counted (``transport.refused_connections``). When the
+autopilot leaves, its motors are stopped through the disarmed ESC and the
+simulator keeps stepping, sending nothing, until the vehicle is on the ground
+(or crashed, or ``HilConfig.safe_timeout_us`` of simulator time has passed:
+``HilSimulatorCore.safe_step``); only then is the next autopilot accepted, so
+none inherits a vehicle in the air. A restarting PX4's reconnect waits in the
+backlog meanwhile and is served then.
+
+``--hil`` listens on 127.0.0.1 unless another address is given; a
+non-loopback one prints a warning on stderr.
+
 The run ends on SIGINT/SIGTERM (exit code 130), after ``--duration`` seconds
 of simulated time or (``--exit-on-disconnect``) when the first autopilot
 leaves (exit code 0); otherwise a new client is accepted after one leaves.
@@ -51,7 +63,7 @@ import numpy as np
 
 from .core import mavlink2
 from .hil import HilConfig, HilSimulatorCore
-from .transport import TcpServer, UdpEndpoint, open_server, parse_endpoint
+from .transport import TcpServer, UdpEndpoint, exposure_warning, open_server, parse_endpoint
 
 __all__ = ["Pacer", "HilRunResult", "TakeoffClockWind", "serve_hil", "add_arguments", "run_from_args", "cli_main"]
 
@@ -135,6 +147,66 @@ class HilRunResult:
         }
 
 
+class CompanionGate:
+    """Lockstep through a companion the autopilot does not wait for (PX4 SITL and an offboard computer).
+
+    The companion sends the vehicle time of each ODOMETRY it has answered (8 bytes, little-endian µs;
+    ``serve_offboard(gate=...)``) to this UDP port. The simulator does not step more than ``lag_us``
+    ahead of it, so PX4, whose clock is the simulator's, runs as fast as PX4 and the companion go and
+    the companion's latency stays bounded in vehicle time. Before the first stamp, and once none has
+    come for ``release_s`` of wall time (the companion finished, or died), it holds nothing.
+    """
+
+    def __init__(self, port: int, lag_us: int = 12_000, release_s: float = 0.5, host: str = "127.0.0.1") -> None:
+        import socket
+
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind((host, port))
+        self.sock.setblocking(False)
+        self.lag_us, self.release_s = int(lag_us), float(release_s)
+        self.latest_us: int | None = None
+        self._last_wall = 0.0
+        self.holds = 0
+        self.hold_s = 0.0
+        self.bad_datagrams = 0
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                data = self.sock.recv(64)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            if len(data) != 8:
+                self.bad_datagrams += 1
+                continue
+            t = int.from_bytes(data, "little", signed=True)
+            self.latest_us = t if self.latest_us is None else max(self.latest_us, t)
+            self._last_wall = time.monotonic()
+
+    def holding(self, t_us: int) -> bool:
+        """True while the simulator at ``t_us`` must wait for the companion."""
+        self._drain()
+        return (self.latest_us is not None and t_us - self.latest_us > self.lag_us
+                and time.monotonic() - self._last_wall < self.release_s)
+
+    def wait(self, timeout_s: float) -> None:
+        import select
+
+        t0 = time.monotonic()
+        select.select([self.sock], [], [], timeout_s)
+        self.holds += 1
+        self.hold_s += time.monotonic() - t0
+
+    def statistics(self) -> dict[str, Any]:
+        return {"holds": self.holds, "hold_s": self.hold_s, "lag_us": self.lag_us,
+                "bad_datagrams": self.bad_datagrams}
+
+    def close(self) -> None:
+        self.sock.close()
+
+
 def serve_hil(
     core: HilSimulatorCore,
     transport: TcpServer | UdpEndpoint,
@@ -145,6 +217,7 @@ def serve_hil(
     exit_on_disconnect: bool = False,
     log: Callable[[str], None] | None = None,
     on_step: Callable[[], None] | None = None,
+    gate: CompanionGate | None = None,
 ) -> HilRunResult:
     """Run the HIL endpoint until ``stop()``, the duration, or (optionally) a disconnect.
 
@@ -170,7 +243,7 @@ def serve_hil(
         if duration_us is not None and sim.t_us - t_start >= duration_us:
             reason = "duration"
             break
-        ready = core.ready_to_step()
+        ready = core.ready_to_step() or core.safing
         timeout = min(pacer.wait_s(), _IDLE_POLL_S) if ready else _IDLE_POLL_S
         gone = False
         for kind, value in transport.poll(timeout):
@@ -183,6 +256,8 @@ def serve_hil(
                 say(f"autopilot disconnected: {value}")
                 core.on_disconnect()
                 gone = True
+            elif kind == "refused":
+                say(f"refused a second autopilot connection from {value}: one at a time")
         flag = core.statistics.autopilot_lockstep_flag
         if flag is not None and flag != core.config.lockstep and not flag_warned:
             say(f"the autopilot says lockstep={flag} (HIL_ACTUATOR_CONTROLS.flags) but this simulator runs "
@@ -193,11 +268,27 @@ def serve_hil(
             reason = "disconnected"
             transport.send(core.data_to_send())
             break
+        if core.safing:
+            # no peer: disarmed ESCs and nothing sent, down to the ground before the next autopilot
+            if pacer.wait_s() == 0.0:
+                core.safe_step()
+                if on_step is not None:
+                    on_step()
+                pacer.stepped(step_us)
+            if not core.safing:
+                say(f"vehicle safe ({core.statistics.safe_reason}, t = {sim.t_us * 1e-6:.3f} s): "
+                    "accepting an autopilot")
+            t_sent = None
+        if not core.safing and not transport.accepting:
+            transport.accept_peers()
         ready = core.ready_to_step()
         if ready and t_sent is not None:
             answer_wait_s += time.monotonic() - t_sent
             answered += 1
             t_sent = None
+        if ready and gate is not None and gate.holding(sim.t_us):
+            gate.wait(0.002)
+            continue
         if ready and pacer.wait_s() == 0.0:
             c0 = time.monotonic()
             core.step()
@@ -211,7 +302,7 @@ def serve_hil(
             continue
         else:
             why = core.waiting_for
-            if why is not None and why != waiting_said and why != "actuators":
+            if why is not None and why != waiting_said and why not in ("actuators", "safing"):
                 say({"autopilot": "waiting for the autopilot's heartbeat",
                      "boot_bound": f"no HIL_ACTUATOR_CONTROLS after {core.config.boot_steps} boot steps: "
                                    "waiting (motors keep their last command)"}[why])
@@ -224,7 +315,8 @@ def serve_hil(
         timing={"simulator_compute_s": compute_s, "autopilot_answer_wait_s": answer_wait_s,
                 "answered_steps": answered,
                 "autopilot_answer_mean_ms": 1e3 * answer_wait_s / answered if answered else None,
-                "simulator_step_mean_ms": 1e3 * compute_s / max(core.statistics.steps, 1)},
+                "simulator_step_mean_ms": 1e3 * compute_s / max(core.statistics.steps, 1),
+                **({"companion_gate": gate.statistics()} if gate is not None else {})},
     )
 
 
@@ -233,7 +325,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     """The ``quadlink sim`` options (for the lead's bridge/cli.py subparser)."""
     p.add_argument("scenario", help="scenario YAML file")
     p.add_argument("--hil", default="tcp://127.0.0.1:4560", metavar="URL",
-                   help="where the autopilot connects: tcp://HOST:PORT (PX4 default) or udp://HOST:PORT")
+                   help="where the autopilot connects: tcp://HOST:PORT (PX4 default) or udp://HOST:PORT; "
+                        "127.0.0.1 unless HOST says otherwise (then a warning is printed)")
     p.add_argument("--speed", type=float, default=1.0, metavar="X",
                    help="simulated time per wall time (0 = as fast as the autopilot answers; default 1)")
     p.add_argument("--free-run", action="store_true",
@@ -250,6 +343,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "non-zero motor command, then wind(t - t_takeoff), the in-process run's phase")
     p.add_argument("--boot-steps", type=int, default=HilConfig.boot_steps, metavar="N",
                    help="steps sent before the first actuator message, then wait (default %(default)s)")
+    p.add_argument("--companion-gate", type=int, default=None, metavar="PORT",
+                   help="lockstep through a companion: UDP port (127.0.0.1) where the companion stamps the "
+                        "ODOMETRY it answered (quadlink offboard --gate); the simulator stays within "
+                        "--gate-lag-us of it")
+    p.add_argument("--gate-lag-us", type=int, default=12_000, metavar="US",
+                   help="how far the simulator may run ahead of the companion (default 12000: 1.5 ODOMETRY "
+                        "periods of PX4's 125 Hz)")
     p.add_argument("--odometry-as", choices=("mocap", "vision"), default="mocap",
                    help="ODOMETRY's estimator_type: mocap (PX4 v1.13's EKF2 ignores it; default) or vision "
                         "(fused by EKF2 when its vision parameters are set: QUADLINK_EKF2_VISION=1)")
@@ -279,6 +379,9 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
     except ValueError as e:
         say(f"--hil: {e}")
         return EXIT_BAD_INPUT
+    exposed = exposure_warning(endpoint.host, "--hil")
+    if exposed:
+        say(exposed)
     if not (math.isfinite(args.speed) and args.speed >= 0):
         say(f"--speed: expected a number >= 0, found {args.speed}")
         return EXIT_BAD_INPUT
@@ -323,13 +426,19 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
         f"{config.step_us} us steps, speed {'max' if args.speed == 0 else f'{args.speed:g}x'}, "
         f"wind on the {args.wind_clock} clock)")
     duration_us = None if args.duration is None else int(round(args.duration * 1e6))
+    try:
+        gate = CompanionGate(args.companion_gate, args.gate_lag_us) if args.companion_gate is not None else None
+    except OSError as e:
+        transport.close()
+        say(f"--companion-gate {args.companion_gate}: {e}")
+        return 1
     truth_log = None
     if args.log:
         from bridge.truthlog import TruthLog
 
         truth_log = TruthLog(args.log, sim, lambda: core.statistics.autopilot_clock_offset_us, scenario)
     try:
-        result = serve_hil(core, transport, speed=args.speed, duration_us=duration_us,
+        result = serve_hil(core, transport, speed=args.speed, duration_us=duration_us, gate=gate,
                            stop=lambda: stop_flag.is_set() or (stop is not None and stop()),
                            exit_on_disconnect=args.exit_on_disconnect, log=say,
                            on_step=truth_log.write if truth_log is not None else None)
@@ -343,6 +452,8 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
     finally:
         # a SIGINT that arrives while the log and statistics are written only sets the flag
         transport.close()
+        if gate is not None:
+            gate.close()
         if truth_log is not None:
             truth_log.close()
         for sig, h in old_handlers.items():
