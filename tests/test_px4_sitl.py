@@ -177,5 +177,7 @@ def test_px4s_own_takeoff_on_quadlinks_simulator_climbs_to_2_5_m_and_holds(tmp_p
     z_true = float(tr["z_m"][min(k, len(tr["z_m"]) - 1)])
     print(f"\nPX4 {version} AUTO take-off to 2.5 m: PX4's local z {min(hold):.3f}..{max(hold):.3f} m over its last "
           f"100 samples; the simulator's truth {z_true:.3f} m at the last one (PX4's estimate {z[-1]:.3f} m)")
-    assert 2.2 < sum(hold) / len(hold) < 2.8 and max(hold) - min(hold) < 0.2
-    assert abs(z_true - z[-1]) < 0.3  # EKF2's height (baro/GPS) against the truth
+    assert max(hold) - min(hold) < 0.2  # PX4 holds its own height steadily
+    assert abs(z_true - 2.5) < 0.15  # and the vehicle is truly at the take-off altitude
+    if version == "v1.13":  # EKF2 v1.13 on the barometer: within 10 cm of the truth; v1.15's GPS height
+        assert abs(z_true - z[-1]) < 0.1  # reference wandered by -0.1 .. +0.4 m here (docs/px4.md)
