@@ -24,11 +24,12 @@ The sequence (``phase``):
    ground), disarmed, and the pre-arm bit of SYS_STATUS when the autopilot
    reports it. We never send the force value.
 4. ``prestream``: neutral setpoints (zero thrust) at the control rate for
-   ``prestream_s`` of vehicle time: PX4 takes OFFBOARD only after the stream
-   has run above 2 Hz for 1 s.
-5. ``arming`` -> ``offboard``: ARM (400), then DO_SET_MODE (176) to OFFBOARD;
-   a refusal is reported with the autopilot's STATUSTEXT and retried a few
-   times, then the run is aborted (and disarmed if armed).
+   ``prestream_s`` of vehicle time (PX4's documentation asks for 1 s of
+   stream; PX4 v1.13.3 itself takes OFFBOARD at the first setpoint).
+5. ``offboard`` -> ``arming``: DO_SET_MODE (176) to OFFBOARD while disarmed,
+   then ARM (400) in OFFBOARD (PX4 v1.15 refuses to arm in its default
+   POSCTL without manual control); a refusal is reported with the
+   autopilot's STATUSTEXT and retried a few times, then the run is aborted.
 6. ``flying``: for each ODOMETRY, the reference at ``t = odometry time -
    start``, the frame controller's step, and the setpoint, sent at once:
    - ``actuators``: the controller's per-motor ESC inputs ``u`` pass through
@@ -65,11 +66,19 @@ The sequence (``phase``):
    the command the controller would give), so a log spans 0 .. duration with
    both ends, as an in-process log does.
 
-Link handling: no heartbeat for ``heartbeat_timeout_us`` (3 s, MAVSDK's) is a
-lost link: streaming stops and it is reported. When the autopilot is heard
-again (or its ODOMETRY clock jumps back: a restart), streams are requested
-again and, if the vehicle is disarmed and ``restart_on_reconnect`` allows,
-the whole sequence starts over (a new flight from ``wait_ready``).
+Link handling: nothing from the autopilot for ``heartbeat_timeout_us`` (3 s,
+MAVSDK's; any of its messages counts, not heartbeats alone) is a lost link:
+streaming stops and it is reported, and the autopilot's offboard-loss
+failsafe takes the vehicle. When the autopilot is heard again with the
+vehicle armed, the companion never restarts (that would stream zero-thrust
+neutral setpoints into the air): it hands the vehicle over (``handed_over``),
+asks it to land and ends once it has disarmed. Disarmed (or after an
+autopilot restart: its ODOMETRY clock jumps back), streams are requested
+again and, if ``restart_on_reconnect`` allows, the whole sequence starts over.
+
+Identity: the companion takes the autopilot's system id and heartbeats as a
+GCS-type component, as MAVSDK does: PX4 sends STATUSTEXT only where a GCS is
+heard, and counts an onboard controller's heartbeat only from its own system.
 
 Timing. Phase changes happen on ODOMETRY (vehicle time) and on COMMAND_ACKs,
 never on heartbeat arrival times. Every ODOMETRY is answered from the first
@@ -104,7 +113,7 @@ from sim.frames import euler_to_quat, quat_conjugate, quat_multiply, quat_to_eul
 from sim.params import VehicleParams
 
 from . import units
-from .core import MAVLINK_MSG_ID_ESC_STATUS, MavlinkConnection, mavlink2
+from .core import MAVLINK_MSG_ID_ESC_STATUS, MavlinkConnection, SigningConfig, mavlink2
 
 m = mavlink2
 
@@ -233,11 +242,15 @@ class OffboardCompanion:
     """Sans-IO companion; see the module docstring."""
 
     def __init__(self, config: OffboardConfig, controller: Any, reference: Any, nominal: VehicleParams,
-                 now_us: int = 0, on_step: Callable[[StepRecord], None] | None = None) -> None:
+                 now_us: int = 0, on_step: Callable[[StepRecord], None] | None = None,
+                 signing: SigningConfig | None = None) -> None:
+        """``signing``: MAVLink 2 signing of the link (core.SigningConfig; the key stays out of ``config``,
+        which is printed and stored): everything sent is signed, and only validly signed frames are taken
+        (unsigned, wrongly signed, replayed: dropped, counted in ``conn.statistics``)."""
         self.config = cfg = config
         self.controller, self.reference, self.nominal = controller, reference, nominal
         self.on_step = on_step
-        self.conn = MavlinkConnection(cfg.system_id, cfg.component_id)
+        self.conn = MavlinkConnection(cfg.system_id, cfg.component_id, signing=signing)
         self.statistics = OffboardStatistics()
         self._out: list[bytes] = []
         self.reports: deque[tuple[int, str]] = deque(maxlen=200)  # (host us, text)
@@ -958,7 +971,11 @@ def serve_offboard(core: OffboardCompanion, listen: tuple[str, int], *, stop: Ca
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", help="scenario YAML file (reference, controller, nominal vehicle, duration)")
     p.add_argument("--connect", default="udp://127.0.0.1:14540", metavar="URL",
-                   help="where to listen for the autopilot: udp://HOST:PORT (PX4 sends to 14540)")
+                   help="where to listen for the autopilot: udp://HOST:PORT (PX4 sends to 14540); 127.0.0.1 "
+                        "unless HOST says otherwise (then a warning is printed)")
+    p.add_argument("--signing-key-file", default=None, metavar="PATH",
+                   help="MAVLink 2 signing key (32 raw bytes or 64 hex characters): sign the link and take only "
+                        "signed frames; without it the key is read from QUADLINK_SIGNING_KEY (64 hex), if set")
     p.add_argument("--interface", choices=("actuators", "rates"), default="actuators",
                    help="actuators: SET_ACTUATOR_CONTROL_TARGET (PX4 <= v1.13); rates: SET_ATTITUDE_TARGET (v1.14+)")
     p.add_argument("--rate", type=float, default=250.0, metavar="HZ", help="control rate (default 250 Hz)")
@@ -1007,7 +1024,8 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
     from controllers.outer_loop import make_outer_loop
     from controllers.reference import make_reference
 
-    from .transport import parse_endpoint
+    from .core import key_file_exposure, load_signing_key
+    from .transport import exposure_warning, parse_endpoint
 
     def say(msg: str) -> None:
         print(f"quadlink offboard: {msg}", file=sys.stderr, flush=True)
@@ -1017,9 +1035,22 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
         if ep.scheme != "udp":
             raise ValueError(f"--connect {args.connect!r}: expected udp://HOST:PORT")
         scenario = load_scenario(args.scenario, args.overrides)
+        key_file = getattr(args, "signing_key_file", None)
+        key = load_signing_key(key_file)  # errors name the file or the variable, never the key
     except (ValueError, OSError, ScenarioError) as e:
         say(str(e))
         return 2
+    exposed = exposure_warning(ep.host, "--connect")
+    if exposed:
+        say(exposed)
+    signing = None
+    if key is not None:
+        signing = SigningConfig(key, clock=time.time)
+        say(f"MAVLink 2 signing (key from {key_file or 'QUADLINK_SIGNING_KEY'}): unsigned, wrongly signed and "
+            "replayed frames are dropped")
+        exposed = key_file_exposure(key_file) if key_file else None
+        if exposed:
+            say(f"warning: {exposed}")
     c = scenario.controller
     gains = c.px4 if c.name == "px4_pid" else c.outer
     controller = make_outer_loop(c.name, scenario.vehicle, gains, args.rate)
@@ -1035,7 +1066,8 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
     on_step, close = (None, lambda: None)
     if args.log:
         on_step, close = _open_log(args.log, controller)
-    core = OffboardCompanion(cfg, controller, reference, scenario.vehicle, time.monotonic_ns() // 1000, on_step)
+    core = OffboardCompanion(cfg, controller, reference, scenario.vehicle, time.monotonic_ns() // 1000, on_step,
+                             signing=signing)
     stop_flag = threading.Event()
     old: dict[int, Any] = {}
     if threading.current_thread() is threading.main_thread():
