@@ -1,0 +1,67 @@
+"""``quadlink bench --quick --json``: the report has every figure the speed targets are measured by.
+
+Benchmarks are not tests: nothing here asserts a time. What is checked is
+that each measurement exists, is a finite positive number, and that the
+JSON on stdout is the whole of stdout (the table goes to stderr then).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+REQUIRED = (
+    "inprocess.real_time_factor",
+    "mock.real_time_factor",
+    "socket_limit.udp_round_trip_us",
+    "socket_limit.tcp_round_trip_us",
+    "codec.encode_us",
+    "codec.decode_us",
+    "reference.solve_ivp_real_time_factor",
+    "per_call_us.physics_step",
+    "per_call_us.esc_step",
+    "per_call_us.controller_step",
+    "offboard_latency.median_us",
+    "offboard_latency.p99_us",
+    "peak_rss_mib",
+)
+
+
+@pytest.fixture(scope="module")
+def bench() -> dict:
+    proc = subprocess.run([sys.executable, "-m", "bridge.bench", "--quick", "--json"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "in-process closed loop" in proc.stderr  # the table, on stderr when the JSON takes stdout
+    return json.loads(proc.stdout)
+
+
+def _get(d: dict, dotted: str):
+    for part in dotted.split("."):
+        d = d[part]
+    return d
+
+
+@pytest.mark.parametrize("key", REQUIRED)
+def test_every_required_figure_is_a_finite_positive_number(bench: dict, key: str) -> None:
+    v = _get(bench, key)
+    assert isinstance(v, (int, float)) and not isinstance(v, bool), (key, v)
+    assert math.isfinite(v) and v > 0, (key, v)
+
+
+def test_percentiles_are_ordered_and_the_mock_run_completed(bench: dict) -> None:
+    lat = bench["offboard_latency"]
+    assert lat["median_us"] <= lat["p99_us"] <= lat["max_us"]
+    assert bench["mock"]["status"] == "completed"
+    assert bench["inprocess"]["status"] == "completed"
+    # the four messages of the chain's lockstep step were each encoded and decoded
+    assert set(bench["codec"]["messages"]) == {"HIL_SENSOR", "HIL_ACTUATOR_CONTROLS", "ODOMETRY",
+                                               "SET_ACTUATOR_CONTROL_TARGET"}
+    assert bench["machine"]["cpus"] >= 1 and bench["quick"] is True
