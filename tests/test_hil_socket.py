@@ -180,30 +180,6 @@ def test_hostile_bytes_do_not_crash_the_server_and_a_new_client_is_served(tcp_se
     assert tcp_server.transport.statistics.connections == 2
 
 
-def test_a_second_client_waits_until_the_first_leaves(tcp_server: Server, mavutil_v2: None) -> None:
-    """One autopilot at a time; the next is served once the first is gone (a restarting PX4)."""
-    m = px4_like_client(tcp_server.transport.port)
-    conn = MavlinkConnection(1, 1)
-    with socket.create_connection(("127.0.0.1", tcp_server.transport.port), timeout=TIMEOUT_S) as second:
-        try:
-            lockstep_over(m, 3, tcp_server.u_h)
-            second.sendall(conn.send(conn.mav.heartbeat_encode(2, 12, 0, 0, 3)))
-            second.settimeout(0.3)
-            with pytest.raises(socket.timeout):
-                second.recv(1)  # not served while the first client is connected
-            lockstep_over(m, 3, tcp_server.u_h)  # the first client is undisturbed
-        finally:
-            m.close()
-        second.settimeout(TIMEOUT_S)
-        got: list = []
-        while not any(x.get_type() == "HIL_SENSOR" for x in got):  # its queued heartbeat started it
-            data = second.recv(65536)
-            assert data, "server closed the waiting client"
-            conn.receive_data(data)
-            got += list(conn.events())
-    assert tcp_server.transport.statistics.connections == 2
-
-
 def test_udp_variant_learns_its_peer_from_the_first_datagram() -> None:
     s = Server(UdpEndpoint("127.0.0.1", 0), HilConfig(boot_steps=1))
     client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

@@ -94,6 +94,20 @@ Hostile input (checked at this boundary; nothing from a peer can raise or reach 
   lockstep goes on), the estimate holds. A HIL_SENSOR time beyond
   ``MAX_TIME_US`` is dropped; one more than ``MAX_HIL_JUMP_US`` ahead of the
   last starts a new session, as one that goes back by more than 1 s does.
+- Who may change the vehicle's state: only system ids in
+  ``trusted_system_ids`` (empty: any system id but 0, MAVLink's broadcast id,
+  which no sender may use). From any other system, a command that changes
+  state (arm, mode, take-off, land, message intervals: every COMMAND_LONG/INT
+  but the read-only ones in ``READ_ONLY_COMMANDS``) is answered
+  MAV_RESULT_DENIED and counted (``untrusted_commands``), and setpoints,
+  PARAM_SET and SET_MODE are dropped and counted (``untrusted_dropped``).
+  Telemetry requests, parameter reads and TIMESYNC are answered to anyone on
+  the link. Which *address* is the link's peer is the transport's business
+  (``autopilot_server.UdpLink``: the configured remote only).
+- Signing (``signing``, a ``core.SigningConfig``): every API link signs what it
+  sends (link id = the link's index) and takes only frames signed with the key;
+  unsigned, wrongly signed and replayed frames are dropped and counted in the
+  link's statistics (core.py, "Signing").
 - API datagrams longer than ``max_datagram_bytes`` are dropped whole
   (``oversized_datagrams``): the parser's cost is per byte, so this bounds the
   cost of one datagram.
@@ -128,7 +142,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -138,7 +152,7 @@ from sim.frames import quat_to_euler, quat_to_rotation, wrap_angle
 from sim.params import VehicleParams
 
 from . import units
-from .core import MAVLINK_MSG_ID_ESC_STATUS, MAVLink_esc_status_message, MavlinkConnection, mavlink2
+from .core import MAVLINK_MSG_ID_ESC_STATUS, MAVLink_esc_status_message, MavlinkConnection, SigningConfig, mavlink2
 from .estimator import EstimatorConfig, StateEstimate, make_estimator
 from .params import ParamError, ParamStore, param_id_str
 
@@ -149,7 +163,7 @@ __all__ = [
     "MODE_CODES", "PX4_MAIN_OFFBOARD", "PX4_MAIN_AUTO", "PX4_SUB_LOITER", "PX4_SUB_LAND", "PX4_SUB_TAKEOFF",
     "FORCE_MAGIC", "DEFAULT_ONBOARD_RATES_HZ", "DEFAULT_NORMAL_RATES_HZ",
     "MAX_SETPOINT_POSITION_M", "MAX_SETPOINT_SPEED_M_S", "MAX_SETPOINT_RATE_RAD_S", "MAX_ALTITUDE_M",
-    "MAX_INTERVAL_US", "MAX_TIME_US", "MAX_HIL_JUMP_US",
+    "MAX_INTERVAL_US", "MAX_TIME_US", "MAX_HIL_JUMP_US", "READ_ONLY_COMMANDS",
 ]
 
 # ----------------------------------------------------------------------------- PX4 modes
@@ -245,6 +259,11 @@ _ACK_FAILED = m.MAV_RESULT_FAILED
 _UINT16_MAX = 65535
 _INT16_MAX = 32767
 
+# Commands that change nothing: answered to any system on the link (every other one needs a trusted sender).
+READ_ONLY_COMMANDS = frozenset({m.MAV_CMD_GET_MESSAGE_INTERVAL, m.MAV_CMD_REQUEST_MESSAGE,
+                                m.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, m.MAV_CMD_GET_HOME_POSITION,
+                                m.MAV_CMD_REQUEST_PROTOCOL_VERSION})
+
 # Bounds on what a peer may ask (beyond them a value is "out of range": dropped or DENIED, counted).
 MAX_SETPOINT_POSITION_M = 100_000.0  # local NED position setpoints: 100 km about the origin
 MAX_SETPOINT_SPEED_M_S = 100.0  # velocity feed-forward
@@ -311,6 +330,9 @@ class AutopilotConfig:
     takeoff_reached_m: float = 0.15  # TAKEOFF ends within this of the target altitude
     esc_mode: Literal["speed_loop", "open_loop"] = "speed_loop"  # the simulator's ESC: scales the baseline's thrust
     max_datagram_bytes: int = 8192  # an API datagram longer than this is dropped whole (0: no limit)
+    # system ids whose commands, setpoints and parameter writes are taken (the companion's, the GCS's);
+    # empty: any system id but 0 (the broadcast id no sender may use)
+    trusted_system_ids: tuple[int, ...] = ()
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -327,6 +349,9 @@ class AutopilotConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"{name}: expected an integer >= 0, found {v!r}")
+        for sid in self.trusted_system_ids:
+            if isinstance(sid, bool) or not isinstance(sid, int) or not 1 <= sid <= 255:
+                raise ValueError(f"trusted_system_ids: expected system ids 1..255, found {sid!r}")
         if not self.links:
             raise ValueError("links: at least one MAVLink link")
         for p in self.links:
@@ -357,6 +382,8 @@ class AutopilotStatistics:
     commands_unsupported: int = 0
     commands_denied: int = 0  # answered MAV_RESULT_DENIED: a used parameter non-finite, out of range or invalid
     oversized_datagrams: int = 0  # API datagrams longer than max_datagram_bytes, dropped unparsed
+    untrusted_commands: int = 0  # state-changing COMMAND_LONG/INT from an untrusted system: DENIED
+    untrusted_dropped: int = 0  # setpoints, PARAM_SET, SET_MODE from an untrusted system: dropped
     controller_resets: int = 0  # position/rate control or mixer state went non-finite: reset, failsafe
     estimator_resets: int = 0  # the estimate went non-finite: estimator reset
     failsafes: int = 0
@@ -378,9 +405,10 @@ class _Stream:
 class _ApiLink:
     """One MAVLink API link: its connection, streams, peers and output buffer."""
 
-    def __init__(self, index: int, profile: str, system_id: int, component_id: int) -> None:
+    def __init__(self, index: int, profile: str, system_id: int, component_id: int,
+                 signing: SigningConfig | None = None) -> None:
         self.index, self.profile = index, profile
-        self.conn = MavlinkConnection(system_id, component_id)
+        self.conn = MavlinkConnection(system_id, component_id, signing=signing)
         self.out: list[bytes] = []
         self.default_us: dict[int, int] = {MSG_IDS[n]: _interval_us(hz) for n, hz in _PROFILES[profile]}
         self.streams: dict[int, _Stream] = {mid: _Stream(iv) for mid, iv in self.default_us.items()}
@@ -418,7 +446,9 @@ class MockAutopilot:
     """The PX4 stand-in. See the module docstring for the protocol and its rules."""
 
     def __init__(self, config: AutopilotConfig | None = None, nominal: VehicleParams | None = None,
-                 now_us: int = 0, rng: np.random.Generator | None = None) -> None:
+                 now_us: int = 0, rng: np.random.Generator | None = None,
+                 signing: SigningConfig | None = None) -> None:
+        """``signing``: sign and check every API link (each with its index as link id); None: unsigned."""
         self.config = cfg = config if config is not None else AutopilotConfig()
         self.nominal = nominal if nominal is not None else VehicleParams()
         self.rng = rng if rng is not None else np.random.default_rng(cfg.seed)
@@ -429,7 +459,10 @@ class MockAutopilot:
         self.statistics = AutopilotStatistics()
         self.hil = MavlinkConnection(cfg.system_id, cfg.component_id)
         self._hil_out: list[bytes] = []
-        self.links = [_ApiLink(i, p, cfg.system_id, cfg.component_id) for i, p in enumerate(cfg.links)]
+        self.links = [_ApiLink(i, p, cfg.system_id, cfg.component_id,
+                               None if signing is None else replace(signing, link_id=i))
+                      for i, p in enumerate(cfg.links)]
+        self._trusted_ids = frozenset(cfg.trusted_system_ids)
         self.estimator = make_estimator(cfg.estimator, self.rng, self.nominal.airframe.gravity_m_s2)
         self.flight = _FlightControl(self.nominal, cfg.airframe, self.params, cfg.esc_mode)
         self._boot_host_us = now_us
@@ -1113,22 +1146,44 @@ class MockAutopilot:
         tc = getattr(msg, "target_component", 0)
         return ts in (0, self.config.system_id) and tc in (0, self.config.component_id)
 
+    def _trusted(self, msg: Any) -> bool:
+        """May this message's sender change the vehicle's state (module docstring)?"""
+        sid = msg.get_srcSystem()
+        return sid != 0 and (not self._trusted_ids or sid in self._trusted_ids)
+
+    def _untrusted_drop(self) -> None:
+        self.statistics.untrusted_dropped += 1
+
     def _on_api_message(self, ln: _ApiLink, msg: Any, now_us: int) -> None:
         mid = msg.get_msgId()
         if mid == m.MAVLINK_MSG_ID_HEARTBEAT:
             ln.peers[(msg.get_srcSystem(), msg.get_srcComponent())] = now_us
         elif mid == m.MAVLINK_MSG_ID_COMMAND_LONG or mid == m.MAVLINK_MSG_ID_COMMAND_INT:
             if self._targets_us(msg):
-                self._on_command(ln, msg)
+                if int(msg.command) in READ_ONLY_COMMANDS or self._trusted(msg):
+                    self._on_command(ln, msg)
+                else:
+                    self.statistics.untrusted_commands += 1
+                    ln.send(m.MAVLink_command_ack_message(int(msg.command), _ACK_DENIED, 0, 0,
+                                                          msg.get_srcSystem(), msg.get_srcComponent()))
         elif mid == m.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET:
             if self._targets_us(msg):
-                self._on_actuator_target(ln, msg, now_us)
+                if self._trusted(msg):
+                    self._on_actuator_target(ln, msg, now_us)
+                else:
+                    self._untrusted_drop()
         elif mid == m.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET:
             if self._targets_us(msg):
-                self._on_attitude_target(ln, msg, now_us)
+                if self._trusted(msg):
+                    self._on_attitude_target(ln, msg, now_us)
+                else:
+                    self._untrusted_drop()
         elif mid == m.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED:
             if self._targets_us(msg):
-                self._on_position_target(ln, msg, now_us)
+                if self._trusted(msg):
+                    self._on_position_target(ln, msg, now_us)
+                else:
+                    self._untrusted_drop()
         elif mid == m.MAVLINK_MSG_ID_PARAM_REQUEST_LIST:
             if self._targets_us(msg):
                 ln.param_queue.extend(range(self.params.count))
@@ -1137,9 +1192,14 @@ class MockAutopilot:
                 self._on_param_read(ln, msg)
         elif mid == m.MAVLINK_MSG_ID_PARAM_SET:
             if self._targets_us(msg):
-                self._on_param_set(ln, msg)
+                if self._trusted(msg):
+                    self._on_param_set(ln, msg)
+                else:
+                    self._untrusted_drop()
         elif mid == m.MAVLINK_MSG_ID_SET_MODE:
-            if msg.target_system in (0, self.config.system_id):
+            if msg.target_system in (0, self.config.system_id) and not self._trusted(msg):
+                self._untrusted_drop()
+            elif msg.target_system in (0, self.config.system_id):
                 main, sub = decode_px4_custom_mode(msg.custom_mode)
                 res = self._request_mode(main, sub)
                 ln.send(m.MAVLink_command_ack_message(m.MAV_CMD_DO_SET_MODE, res, 0, 0,

@@ -10,8 +10,18 @@ How it works. A thin loop around the sans-IO ``autopilot.MockAutopilot``:
   a heartbeat).
 - MAVLink API links: like PX4's ``mavlink -u 14580 -o 14540``, each link binds
   a local UDP port (the remote port + 40 unless given: 14580 for 14540, 14590
-  for 14550) on 127.0.0.1 and sends to the remote address until a datagram
-  arrives, then to the address of the latest datagram received.
+  for 14550) on 127.0.0.1 (``--bind`` for another address, with a warning) and
+  talks to its **configured remote only**: datagrams from any other address
+  are dropped and counted (``foreign_datagrams``), never answered, so a stray
+  sender can neither divert the telemetry (as a HEARTBEAT every 0.5 s once did,
+  when replies went to the latest sender) nor command the vehicle. Which
+  *system ids* may change state is the core's ``trusted_system_ids``
+  (``--trusted-sysid``).
+- Signing: with a key (``--signing-key-file PATH``, 32 raw bytes or 64 hex
+  characters, or the environment variable ``QUADLINK_SIGNING_KEY``; never on
+  the command line or in a scenario) every API link signs and takes only
+  validly signed frames (core.py, "Signing"). The key is never printed or
+  written to the statistics.
 - One selector waits on every socket at most until the core's next timer
   (``get_timer``) or 50 ms; every received chunk goes to the core with the
   host monotonic clock in microseconds; whatever the core queued is sent.
@@ -38,8 +48,9 @@ from pathlib import Path
 from typing import Any
 
 from .autopilot import AutopilotConfig, MockAutopilot
+from .core import SigningConfig, key_file_exposure, load_signing_key
 from .estimator import EstimatorConfig
-from .transport import Endpoint, parse_endpoint
+from .transport import Endpoint, exposure_warning, parse_endpoint
 
 __all__ = ["HilClient", "UdpLink", "serve_autopilot", "add_arguments", "run_from_args", "cli_main"]
 
@@ -83,7 +94,9 @@ class HilClient:
         ep = self.endpoint
         if ep.scheme == "udp":
             s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind(("127.0.0.1" if ep.host in ("127.0.0.1", "localhost") else "", 0))
+            if ep.host in ("127.0.0.1", "localhost"):
+                s.bind(("127.0.0.1", 0))
+            # else connect() binds the one interface that routes to the simulator, never all of them
             s.connect((ep.host, ep.port))
             s.setblocking(False)
             self.sock = s
@@ -170,17 +183,22 @@ class HilClient:
 
 
 class UdpLink:
-    """A MAVLink API link: bound local UDP port, remote = configured address until a peer speaks."""
+    """A MAVLink API link: bound local UDP port; talks to its configured remote address only."""
 
-    def __init__(self, remote: Endpoint, local_port: int | None, sel: selectors.BaseSelector, index: int) -> None:
+    def __init__(self, remote: Endpoint, local_port: int | None, sel: selectors.BaseSelector, index: int,
+                 bind_host: str = "127.0.0.1") -> None:
         if remote.scheme != "udp":
             raise ValueError(f"{remote.url()}: MAVLink API links are udp://HOST:PORT")
         self.index = index
-        self.remote = (remote.host, remote.port)
-        self.peer: tuple[str, int] | None = None
+        try:
+            host = socket.gethostbyname(remote.host)  # compared with datagram sources: an address, not a name
+        except OSError as e:
+            raise ValueError(f"{remote.url()}: cannot resolve {remote.host!r} ({e})") from None
+        self.remote = (host, remote.port)
+        self.peer: tuple[str, int] | None = None  # the remote, once it has spoken
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
-            s.bind(("127.0.0.1", remote.port + 40 if local_port is None else local_port))
+            s.bind((bind_host, remote.port + 40 if local_port is None else local_port))
             s.setblocking(False)
         except OSError:
             s.close()
@@ -188,6 +206,8 @@ class UdpLink:
         self.sock = s
         sel.register(s, selectors.EVENT_READ, self)
         self.bytes_in = self.bytes_out = self.dropped = 0
+        self.foreign_datagrams = 0  # from another address than the remote: dropped, never answered
+        self.foreign_bytes = 0
 
     @property
     def local_port(self) -> int:
@@ -202,15 +222,23 @@ class UdpLink:
                 break
             except OSError:
                 break  # ICMP port unreachable: nobody listens on the remote port yet
+            if addr != self.remote:
+                self.foreign_datagrams += 1  # a stray or hostile sender: not our peer
+                self.foreign_bytes += len(data)
+                continue
             self.peer = addr
             self.bytes_in += len(data)
             out.append(data)
         return out
 
+    def statistics(self) -> dict[str, int]:
+        return {"bytes_in": self.bytes_in, "bytes_out": self.bytes_out, "dropped_bytes": self.dropped,
+                "foreign_datagrams": self.foreign_datagrams, "foreign_bytes": self.foreign_bytes}
+
     def send(self, data: bytes) -> None:
         if not data:
             return
-        dest = self.peer or self.remote
+        dest = self.remote
         view = memoryview(data)
         # whole messages per datagram: split on our own frame boundaries only when large
         for i in range(0, len(view), 60000):
@@ -240,11 +268,14 @@ class AutopilotRunResult:
 def serve_autopilot(core: MockAutopilot, hil: Endpoint, links: Sequence[tuple[Endpoint, int | None]],
                     *, stop: Callable[[], bool] = lambda: False, log: Callable[[str], None] | None = None,
                     on_ready: Callable[[list[int]], None] | None = None,
-                    on_statustext: Callable[[int, str], None] | None = None) -> AutopilotRunResult:
+                    on_statustext: Callable[[int, str], None] | None = None,
+                    bind_host: str = "127.0.0.1") -> AutopilotRunResult:
     """Run the mock on sockets until ``stop()``. ``links``: (remote endpoint, local port or None) per API link.
 
-    ``on_ready(local_ports)`` is called once the API sockets are bound. Never
-    blocks longer than 50 ms without checking ``stop``.
+    ``on_ready(local_ports)`` is called once the API sockets are bound (on
+    ``bind_host``). Never blocks longer than 50 ms without checking ``stop``.
+    The result's ``statistics["udp"]`` has each link's socket counters
+    (``foreign_datagrams``: from other addresses than the remote, dropped).
     """
     say = log or (lambda _m: None)
     statustext = on_statustext or (lambda _sev, _text: None)
@@ -258,10 +289,10 @@ def serve_autopilot(core: MockAutopilot, hil: Endpoint, links: Sequence[tuple[En
     reason = "stopped"
     try:
         for i, (ep, lp) in enumerate(links):
-            api.append(UdpLink(ep, lp, sel, i))
+            api.append(UdpLink(ep, lp, sel, i, bind_host))
         if on_ready is not None:
             on_ready([ln.local_port for ln in api])
-        say(f"MAVLink: " + ", ".join(f"127.0.0.1:{ln.local_port} -> {ln.remote[0]}:{ln.remote[1]}" for ln in api)
+        say(f"MAVLink: " + ", ".join(f"{bind_host}:{ln.local_port} -> {ln.remote[0]}:{ln.remote[1]}" for ln in api)
             + f"; simulator at {hil.url()}")
         while not stop():
             now_s = time.monotonic()
@@ -308,8 +339,9 @@ def serve_autopilot(core: MockAutopilot, hil: Endpoint, links: Sequence[tuple[En
         for ln in api:
             ln.close()
         sel.close()
-    return AutopilotRunResult(reason, time.monotonic() - wall0, core.t_us, core.link_statistics(),
-                              hil_link.connects)
+    statistics = core.link_statistics()
+    statistics["udp"] = {f"mavlink{ln.index}": ln.statistics() for ln in api}
+    return AutopilotRunResult(reason, time.monotonic() - wall0, core.t_us, statistics, hil_link.connects)
 
 
 # ----------------------------------------------------------------------------- CLI
@@ -344,6 +376,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="PX4 parameter override at boot (repeatable), e.g. COM_OF_LOSS_T=1.0")
     p.add_argument("--sysid", type=int, default=1, help="MAVLink system id (MAV_SYS_ID)")
+    p.add_argument("--bind", default="127.0.0.1", metavar="ADDRESS",
+                   help="local address of the MAVLink API links (default 127.0.0.1; any other prints a warning)")
+    p.add_argument("--trusted-sysid", type=int, action="append", default=[], metavar="ID",
+                   help="a system id whose commands, setpoints and parameter writes are taken (repeatable; "
+                        "default: any but 0). Others get COMMAND_ACK DENIED or are dropped, and counted")
+    p.add_argument("--signing-key-file", default=None, metavar="PATH",
+                   help="MAVLink 2 signing key (32 raw bytes or 64 hex characters) for the API links; without "
+                        "it the key is read from the QUADLINK_SIGNING_KEY environment variable (64 hex), if set")
     p.add_argument("--seed", type=int, default=0, help="seed of the estimate's noise")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                    help="override a --scenario value (repeatable)")
@@ -388,6 +428,7 @@ def _config_from_args(args: argparse.Namespace) -> tuple[AutopilotConfig, Any]:
     cfg = AutopilotConfig(system_id=args.sysid, airframe=args.airframe, lockstep=not args.free_run,
                           companion_lockstep=not args.no_companion_lockstep, estimator=est, links=links,
                           params=tuple(params), esc_mode=esc_mode, seed=args.seed,
+                          trusted_system_ids=tuple(getattr(args, "trusted_sysid", None) or ()),
                           companion_gate_us=int(round(max(args.wait_companion, 0.0) * 1e6)))
     return cfg, nominal
 
@@ -404,9 +445,24 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
         for ep, _ in links:
             if ep.scheme != "udp":
                 raise ValueError(f"{ep.url()}: MAVLink links are udp://HOST:PORT")
+        bind = getattr(args, "bind", "127.0.0.1") or "127.0.0.1"
+        for host, option in [(hil.host, "--hil"), (bind, "--bind")] + [(ep.host, "--mavlink/--gcs") for ep, _ in links]:
+            exposed = exposure_warning(host, option)
+            if exposed:
+                say(exposed)
         cfg, nominal = _config_from_args(args)
-        core = MockAutopilot(cfg, nominal, now_us=_now_us())
-    except (ValueError, OSError) as e:
+        key_file = getattr(args, "signing_key_file", None)
+        key = load_signing_key(key_file)  # SigningKeyError names the file or the variable, never the key
+        signing = None
+        if key is not None:
+            signing = SigningConfig(key, clock=time.time)
+            say(f"MAVLink 2 signing on the API links (key from {key_file or 'QUADLINK_SIGNING_KEY'}): "
+                "unsigned, wrongly signed and replayed frames are dropped")
+            exposed = key_file_exposure(key_file) if key_file else None
+            if exposed:
+                say(f"warning: {exposed}")
+        core = MockAutopilot(cfg, nominal, now_us=_now_us(), signing=signing)
+    except (ValueError, OSError) as e:  # SigningKeyError is a ValueError
         say(str(e))
         return 2
     stop_flag = threading.Event()
@@ -416,7 +472,8 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
             old[sig] = signal.signal(sig, lambda *_: stop_flag.set())
     try:
         result = serve_autopilot(core, hil, links, stop=lambda: stop_flag.is_set() or (stop is not None and stop()),
-                                 log=say, on_statustext=None if args.quiet else (lambda _s, text: say(text)))
+                                 log=say, on_statustext=None if args.quiet else (lambda _s, text: say(text)),
+                                 bind_host=bind)
     except OSError as e:
         say(f"cannot bind: {e}")
         return 1
@@ -426,6 +483,13 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
     st = core.statistics
     say(f"stopped after {result.wall_time_s:.2f} s wall, vehicle time {core.t_us * 1e-6:.3f} s; "
         f"{st.cycles} cycles, {st.companion_matched} lockstep matches, {st.companion_timeouts} lockstep timeouts")
+    foreign = sum(u["foreign_datagrams"] for u in result.statistics["udp"].values())
+    rejected = [sum(int(ln.conn.statistics.as_dict()[k]) for ln in core.links)
+                for k in ("unsigned_rejected", "bad_signature", "replayed")]
+    if foreign or st.untrusted_commands or st.untrusted_dropped or any(rejected):
+        say(f"refused: {foreign} datagrams from other addresses, {st.untrusted_commands} commands and "
+            f"{st.untrusted_dropped} setpoints/writes from untrusted systems; signing: {rejected[0]} unsigned, "
+            f"{rejected[1]} bad signatures, {rejected[2]} replays")
     if args.stats:
         Path(args.stats).write_text(json.dumps(result.as_dict(), indent=2, sort_keys=True, default=str) + "\n")
     return 0

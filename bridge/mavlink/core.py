@@ -44,6 +44,34 @@ repeated ``FE 00`` (the flood of issue 8) 1.2-1.5 us before this parser,
 found (``FE 01`` repeated: a CRC check every 2 bytes) 1.2 us before, 0.37 us
 now.
 
+Signing (MAVLink 2 message signing, https://mavlink.io/en/guide/message_signing.html).
+With a ``SigningConfig`` (a 32-byte ``SigningKey``, a link id, an optional clock),
+every frame we send is signed: incompatibility flag 0x01 and 13 bytes of link
+id, 48-bit timestamp (10 us units since 2015-01-01 UTC) and the first 6 bytes
+of SHA-256(key + frame + link id + timestamp). Our timestamp is
+``max(last + 1, clock)``: monotonic per message, never behind the host clock
+when one is given, and raised to the newest valid timestamp received. A CRC-good
+frame we receive is then checked before it is decoded, and dropped whole (the
+parser moves past it, it is a genuine frame) and counted when it is:
+
+- unsigned, or MAVLink 1 (``unsigned_rejected``), unless its message id is in
+  ``accept_unsigned`` (empty by default: nothing is taken unsigned);
+- signed with another key, or altered (``bad_signature``; compared in constant
+  time);
+- a replay (``replayed``): its timestamp is not newer than the last one accepted
+  from its stream (system id, component id, link id), or, for a stream not seen
+  before, more than one minute behind our own timestamp. The signature is
+  checked first, so only a frame signed with our key moves a stream's
+  timestamp (pymavlink's own check moves it before comparing signatures, which
+  lets one forged frame with a far-future timestamp silence a stream). Stream
+  timestamps outlive ``reset()``: a reconnect does not reopen old frames.
+
+A duplicated datagram is a replay, and so is one overtaken by a newer frame of
+its stream: with signing, reordering on the link costs the older frames. The
+key never appears in a repr, a statistic or an error message;
+``load_signing_key`` reads it from a file or ``QUADLINK_SIGNING_KEY`` (the only
+I/O here, at configuration time).
+
 Nothing in ``receive_data`` raises on hostile input: every failure is a counter
 in ``statistics``. ``send`` raises ``MavlinkLocalError`` when *our* message cannot
 be packed (a value out of its field's range): that is a bug on this side.
@@ -58,11 +86,15 @@ other message.
 from __future__ import annotations
 
 import binascii
+import hashlib
+import hmac
+import os
 import re
 import struct
 from collections import deque
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from types import ModuleType
 from typing import Any
 
@@ -73,7 +105,8 @@ __all__ = [
     "MAVLink_esc_info_message", "MAVLink_esc_status_message", "register_extra_messages",
     "MAVLINK_MSG_ID_ESC_INFO", "MAVLINK_MSG_ID_ESC_STATUS",
     "ESC_CONNECTION_TYPE_DSHOT", "ESC_FAILURE_NONE", "ESC_FAILURE_OVER_CURRENT",
-    "crc_x25",
+    "crc_x25", "SigningKey", "SigningConfig", "SigningKeyError", "load_signing_key", "signing_timestamp",
+    "SIGNING_KEY_ENV", "SIGNING_EPOCH_UNIX_S", "SIGNING_NEW_STREAM_WINDOW", "key_file_exposure",
 ]
 
 MAVLink_message = mavlink2.MAVLink_message
@@ -228,6 +261,143 @@ def register_extra_messages(dialect: ModuleType = mavlink2) -> None:
 register_extra_messages(mavlink2)
 
 
+# ----------------------------------------------------------------------------- signing
+SIGNING_KEY_ENV = "QUADLINK_SIGNING_KEY"  # 64 hex characters
+SIGNING_EPOCH_UNIX_S = 1_420_070_400  # 2015-01-01T00:00:00Z, the signing timestamps' origin
+SIGNING_TICKS_PER_S = 100_000  # timestamps count 10 us units
+SIGNING_NEW_STREAM_WINDOW = 60 * SIGNING_TICKS_PER_S  # a new stream may lag our timestamp by 1 minute at most
+_SIGNING_TS_MAX = (1 << 48) - 1
+_SIGNATURE_BYTES = 6
+
+
+class SigningKeyError(ValueError):
+    """A signing key that cannot be used; the message names its source, never its bytes."""
+
+
+def signing_timestamp(unix_s: float) -> int:
+    """The signing timestamp [10 us units since 2015-01-01 UTC] of a Unix time [s]."""
+    return max(0, min(_SIGNING_TS_MAX, int((unix_s - SIGNING_EPOCH_UNIX_S) * SIGNING_TICKS_PER_S)))
+
+
+class SigningKey:
+    """A 32-byte MAVLink 2 signing secret. Its repr is redacted; equality is constant-time."""
+
+    __slots__ = ("_secret",)
+
+    def __init__(self, secret: bytes | bytearray) -> None:
+        secret = bytes(secret)
+        if len(secret) != 32:
+            raise SigningKeyError(f"a signing key is 32 bytes, found {len(secret)}")
+        if not any(secret):
+            # MAVLink's SETUP_SIGNING with an all-zero key means "signing off": never a key
+            raise SigningKeyError("an all-zero signing key disables signing in MAVLink; not accepted")
+        self._secret = secret
+
+    @classmethod
+    def from_hex(cls, text: str) -> "SigningKey":
+        text = text.strip()
+        if len(text) != 64:
+            raise SigningKeyError(f"expected 64 hex characters, found {len(text)} characters")
+        try:
+            return cls(bytes.fromhex(text))
+        except ValueError:
+            raise SigningKeyError("expected 64 hex characters (0-9, a-f)") from None
+
+    @property
+    def secret(self) -> bytes:
+        return self._secret
+
+    def __repr__(self) -> str:
+        return "SigningKey(<redacted>)"
+
+    __str__ = __repr__
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, SigningKey) and hmac.compare_digest(self._secret, other._secret)
+
+    def __hash__(self) -> int:
+        return hash(hashlib.sha256(b"quadlink-key-id" + self._secret).digest())
+
+    def __reduce__(self) -> Any:
+        raise TypeError("a SigningKey is not pickled (it would leave the process)")
+
+
+@dataclass(frozen=True)
+class SigningConfig:
+    """How one link signs and checks frames (module docstring, "Signing").
+
+    ``link_id``: ours, in every signature (0..255; one per link of a system).
+    ``initial_timestamp``: the lowest timestamp we sign with [10 us since 2015]
+    (a stored one, per the spec); ``clock``: the host's Unix time [s] (e.g.
+    ``time.time``) so our timestamp never falls behind real time; None for the
+    counter alone (tests, deterministic runs). ``accept_unsigned``: message ids
+    taken unsigned (PX4 v1.17 takes RADIO_STATUS, ADSB_VEHICLE, COLLISION); none
+    by default.
+    """
+
+    key: SigningKey
+    link_id: int = 0
+    initial_timestamp: int = 0
+    clock: Callable[[], float] | None = None
+    accept_unsigned: frozenset[int] = frozenset()
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.key, SigningKey):
+            raise TypeError("SigningConfig.key: expected a SigningKey")
+        if not (isinstance(self.link_id, int) and 0 <= self.link_id <= 255):
+            raise ValueError(f"link_id: expected 0..255, found {self.link_id!r}")
+        if not (isinstance(self.initial_timestamp, int) and 0 <= self.initial_timestamp <= _SIGNING_TS_MAX):
+            raise ValueError("initial_timestamp: expected 0 .. 2**48 - 1 (10 us units since 2015-01-01)")
+        object.__setattr__(self, "accept_unsigned", frozenset(int(x) for x in self.accept_unsigned))
+
+
+def load_signing_key(path: str | os.PathLike[str] | None = None,
+                     environ: Mapping[str, str] | None = None) -> SigningKey | None:
+    """The signing key from ``path`` (32 raw bytes, or 64 hex characters) or else from the environment
+    variable ``QUADLINK_SIGNING_KEY`` (64 hex characters); None when neither is given.
+
+    Raises ``SigningKeyError`` (naming the file or the variable, never the key) for a file that cannot
+    be read or a value that is not a key. Never from the command line or a scenario: both end up in
+    logs, shell histories and process listings.
+    """
+    if path is not None and str(path) != "":
+        p = Path(path)
+        try:
+            data = p.read_bytes()
+        except OSError as e:
+            raise SigningKeyError(f"signing key file {p}: {e.strerror or e}") from None
+        try:
+            if len(data) == 32:
+                return SigningKey(data)
+            try:
+                text = data.decode("ascii")
+            except UnicodeDecodeError:
+                raise SigningKeyError(f"expected 32 raw bytes or 64 hex characters, found {len(data)} bytes") \
+                    from None
+            return SigningKey.from_hex(text)
+        except SigningKeyError as e:
+            raise SigningKeyError(f"signing key file {p}: {e}") from None
+    env = os.environ if environ is None else environ
+    value = env.get(SIGNING_KEY_ENV, "")
+    if not value.strip():
+        return None
+    try:
+        return SigningKey.from_hex(value)
+    except SigningKeyError as e:
+        raise SigningKeyError(f"{SIGNING_KEY_ENV}: {e}") from None
+
+
+def key_file_exposure(path: str | os.PathLike[str]) -> str | None:
+    """A warning when a key file can be read by other users (as ssh warns of its keys); None otherwise."""
+    try:
+        mode = Path(path).stat().st_mode
+    except OSError:
+        return None
+    if mode & 0o077:
+        return f"signing key file {path} is accessible by other users (mode {mode & 0o777:o}); chmod 600 it"
+    return None
+
+
 # ----------------------------------------------------------------------------- statistics
 @dataclass(slots=True)
 class LinkStatistics:
@@ -247,6 +417,11 @@ class LinkStatistics:
     drops: int = 0  # sum of sequence-number gaps, per (system, component)
     candidates: int = 0  # start markers whose header was examined (parser work: at most one per byte in)
     crc_bytes: int = 0  # bytes run through the CRC for candidates (parser work: at most 263 per candidate)
+    # signing (only when the link signs): CRC-good frames dropped before decoding, and the accepted ones
+    unsigned_rejected: int = 0  # unsigned (or MAVLink 1) on a signed link
+    bad_signature: int = 0  # signed with another key, or altered
+    replayed: int = 0  # timestamp not newer than its stream's last, or a new stream > 1 min behind ours
+    signed_in: int = 0  # frames whose signature and timestamp were accepted
 
     @property
     def errors(self) -> int:
@@ -262,6 +437,8 @@ class LinkStatistics:
             "bad_length": self.bad_length, "unknown_id": self.unknown_id,
             "decode_errors": self.decode_errors, "drops": self.drops,
             "candidates": self.candidates, "crc_bytes": self.crc_bytes,
+            "unsigned_rejected": self.unsigned_rejected, "bad_signature": self.bad_signature,
+            "replayed": self.replayed, "signed_in": self.signed_in,
         }
 
 
@@ -271,16 +448,32 @@ class MavlinkConnection:
 
     ``system_id``/``component_id`` go into every frame we send; ``mav`` is the
     pymavlink ``MAVLink`` object, handy for its ``*_encode`` constructors
-    (``conn.send(conn.mav.heartbeat_encode(...))``).
+    (``conn.send(conn.mav.heartbeat_encode(...))``). ``signing``: sign what we
+    send and take only validly signed frames (module docstring, "Signing").
     """
 
-    def __init__(self, system_id: int, component_id: int, dialect: ModuleType = mavlink2) -> None:
+    def __init__(self, system_id: int, component_id: int, dialect: ModuleType = mavlink2,
+                 signing: SigningConfig | None = None) -> None:
         if not (0 <= system_id <= 255 and 0 <= component_id <= 255):
             raise ValueError(f"system/component id out of 0..255: {system_id}, {component_id}")
         register_extra_messages(dialect)
         self.system_id, self.component_id = system_id, component_id
         self.dialect = dialect
         self.mav = dialect.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        # Frames are decoded by a second MAVLink object that never holds the key: signatures are checked
+        # here (_verify), before decoding, and pymavlink's own check must not run (see "Signing").
+        self._rx = dialect.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self.signing = signing
+        self._sign_ts = 0  # our signing timestamp: the last one sent or accepted
+        self._streams: dict[tuple[int, int, int], int] = {}  # (system, component, link id) -> last timestamp
+        if signing is not None:
+            sg = self.mav.signing
+            sg.secret_key = signing.key.secret
+            sg.link_id = signing.link_id
+            sg.sign_outgoing = True
+            self._sign_ts = signing.initial_timestamp
+            if signing.clock is not None:
+                self._sign_ts = max(self._sign_ts, signing_timestamp(signing.clock()))
         self._map: dict[int, Any] = dialect.mavlink_map
         self._buf = bytearray()
         self._events: deque[Any] = deque()
@@ -332,8 +525,14 @@ class MavlinkConnection:
         """Bytes of an incomplete frame waiting for the rest."""
         return len(self._buf)
 
+    @property
+    def signing_timestamp(self) -> int:
+        """Our signing timestamp [10 us units since 2015-01-01]: the last sent or accepted (0: no signing)."""
+        return self._sign_ts
+
     def reset(self) -> None:
-        """Forget partial input, queued events and sequence history (a new peer); keep statistics."""
+        """Forget partial input, queued events and sequence history (a new peer); keep statistics and the
+        signing streams' timestamps (replay protection outlives a reconnect)."""
         self._buf.clear()
         self._events.clear()
         self._last_seq.clear()
@@ -357,6 +556,7 @@ class MavlinkConnection:
         frame start whose frame does not fit is rejected (``bad_length``) and the scan goes on."""
         buf, st = self._buf, self.statistics
         search, crc16, infos = _CANDIDATE.search, _mcrf4xx, self._info
+        signing = self.signing
         n = len(buf)
         i = 0
         candidates = crc_bytes = garbage = bad_length = unknown = bad_crc = 0
@@ -419,8 +619,11 @@ class MavlinkConnection:
                 bad_crc += 1
                 i += 1
                 continue
+            if signing is not None and not self._verify(buf, i, flen, b == _STX_V2, msgid):
+                i += flen  # a genuine frame (its CRC is good), refused whole: nothing to resync on inside
+                continue
             try:
-                msg = self.mav.decode(buf[i:i + flen])
+                msg = self._rx.decode(buf[i:i + flen])
             except Exception:
                 st.decode_errors += 1
                 i += 1
@@ -436,6 +639,40 @@ class MavlinkConnection:
         st.bad_crc += bad_crc
         if i:
             del buf[:i]
+
+    def _verify(self, buf: bytearray, i: int, flen: int, v2: bool, msgid: int) -> bool:
+        """Signing checks of the CRC-good frame ``buf[i:i + flen]``; False (counted) to drop it."""
+        signing, st = self.signing, self.statistics
+        assert signing is not None
+        if not v2 or not (buf[i + 2] & _IFLAG_SIGNED):
+            if msgid in signing.accept_unsigned:
+                return True
+            st.unsigned_rejected += 1
+            return False
+        end = i + flen
+        digest = hashlib.sha256(signing.key.secret + buf[i:end - _SIGNATURE_BYTES]).digest()
+        if not hmac.compare_digest(digest[:_SIGNATURE_BYTES], bytes(buf[end - _SIGNATURE_BYTES:end])):
+            st.bad_signature += 1
+            return False
+        sig = end - _SIGNATURE_LEN
+        ts = int.from_bytes(buf[sig + 1:sig + 7], "little")
+        stream = (buf[i + 5], buf[i + 6], buf[sig])  # (system, component, link id)
+        last = self._streams.get(stream)
+        if last is None:
+            local = self._sign_ts
+            if signing.clock is not None:
+                local = max(local, signing_timestamp(signing.clock()))
+            if ts + SIGNING_NEW_STREAM_WINDOW < local:
+                st.replayed += 1  # a new stream from the past: a recording of an earlier session
+                return False
+        elif ts <= last:
+            st.replayed += 1
+            return False
+        self._streams[stream] = ts
+        if ts > self._sign_ts:
+            self._sign_ts = ts  # the spec: our timestamp follows the newest valid one received
+        st.signed_in += 1
+        return True
 
     def _account_in(self, msg: Any) -> None:
         st = self.statistics
@@ -454,8 +691,17 @@ class MavlinkConnection:
 
     # ------------------------------------------------------------------ sending
     def send(self, msg: Any) -> bytes:
-        """Pack ``msg`` (a pymavlink message) with our ids and the next sequence number."""
+        """Pack ``msg`` (a pymavlink message) with our ids and the next sequence number (signed when the
+        link signs: timestamp ``max(last + 1, clock)``)."""
         mav = self.mav
+        signing = self.signing
+        if signing is not None:
+            ts = self._sign_ts + 1
+            if signing.clock is not None:
+                c = signing_timestamp(signing.clock())
+                if c > ts:
+                    ts = c
+            self._sign_ts = mav.signing.timestamp = ts
         try:
             data = msg.pack(mav)
         except (struct.error, TypeError, ValueError, IndexError) as e:

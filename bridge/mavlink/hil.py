@@ -34,6 +34,14 @@ The handshake, as PX4 v1.13/v1.14 SITL expects (docs: ../shared/px4-interfaces.m
 5. **Free run** (``lockstep=False``, for ``px4_sitl_nolockstep``): once the
    autopilot is heard, every call to ``step`` (the transport's real-time tick)
    advances; actuator messages only update outputs.
+6. **One peer, and a safe vehicle between peers.** When the autopilot leaves
+   (``on_disconnect``) its ESC signal is gone: the motors are stopped through
+   the disarmed ESC (``set_actuators(0, armed=False)``: freewheeling or braked,
+   never reversed) and the core is ``safing``: ``safe_step`` advances the
+   simulator with nothing sent until the vehicle is on the ground (contact) or
+   crashed, or ``safe_timeout_us`` of simulator time has passed. Only then
+   may the transport take the next autopilot (``sim_server`` calls
+   ``accept_peers()``), which so never inherits a vehicle in the air.
 
 Per step the core sends, in this order: one HIL_SENSOR (``id`` 0,
 ``time_usec`` = simulator time; body FRD specific force and rates from the
@@ -141,12 +149,15 @@ class HilConfig:
     start_epoch_us: int = 1_700_000_000_000_000  # UTC of simulator time 0 (fixed: runs stay deterministic)
     mav_type: int = mavlink2.MAV_TYPE_GENERIC  # our HEARTBEAT: not a vehicle,
     mav_autopilot: int = mavlink2.MAV_AUTOPILOT_INVALID  # and not an autopilot (as jMAVSim)
+    # after the autopilot leaves: at most this much simulator time with disarmed ESCs before the next
+    # autopilot may connect, when the vehicle has not reached the ground (a fall from 240 m: ~7 s)
+    safe_timeout_us: int = 10_000_000
 
     def __post_init__(self) -> None:
         ints = ("step_us", "boot_steps", "system_id", "component_id", "sensor_id", "heartbeat_interval_us",
                 "state_interval_us", "raw_rpm_interval_us", "esc_status_interval_us", "esc_info_interval_us",
                 "battery_interval_us", "odometry_interval_us", "start_epoch_us", "mav_type", "mav_autopilot",
-                "odometry_estimator_type")
+                "odometry_estimator_type", "safe_timeout_us")
         for name in ints:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
@@ -196,6 +207,9 @@ class HilStatistics:
     autopilot_lockstep_flag: bool | None = None  # HIL_ACTUATOR_CONTROLS.flags bit 0 as last seen
     connects: int = 0
     disconnects: int = 0
+    safing_steps: int = 0  # steps run with disarmed ESCs and no peer, making the vehicle safe
+    made_safe: int = 0  # times the vehicle was made safe after a disconnect
+    safe_reason: str = ""  # the last time: "on the ground", "crashed", "time bound" (or "no contact flag")
     first_thrust_us: int | None = None  # simulator time of the first armed, non-zero motor output
     # HIL_ACTUATOR_CONTROLS.time_usec minus the simulator's time at its arrival, last seen: 0 in lockstep,
     # the autopilot's clock offset without it (PX4 nolockstep stamps its host monotonic clock)
@@ -258,6 +272,8 @@ class HilSimulatorCore:
         self._kind_of: dict[type, str] = {}
         self._streams = [_Stream(mid, cfg.default_interval_us(mid)) for mid in STREAM_IDS]
         self._stream_by_id = {s.msg_id: s for s in self._streams}
+        self.safing = False  # between peers: the vehicle is being made safe (no peer may connect yet)
+        self._safe_deadline_us = 0
         self._reset_link_state()
 
     @property
@@ -287,12 +303,44 @@ class HilSimulatorCore:
         self.statistics.connects += 1
 
     def on_disconnect(self) -> None:
-        """The autopilot left: its ESC signal is gone, so the motors stop (explicitly, not silently)."""
+        """The autopilot left: its ESC signal is gone, so the motors stop (explicitly, not silently), and
+        the vehicle is made safe before another autopilot may take it (``safing``, ``safe_step``)."""
         self.statistics.disconnects += 1
         self.sim.set_actuators(self._zeros, armed=False)
         self.conn.reset()
         self._reset_link_state()
         self.autopilot_seen = False
+        self.safing = True
+        self._safe_deadline_us = self.sim.t_us + self.config.safe_timeout_us
+        self._check_safe()
+
+    def _check_safe(self) -> None:
+        tr = self.sim.truth
+        landed = getattr(tr, "landed", None)
+        if getattr(tr, "crashed", False):
+            reason = "crashed"
+        elif landed is None:
+            reason = "no contact flag"  # a stand-in simulator without Truth.landed: nothing to wait for
+        elif landed:
+            reason = "on the ground"
+        elif self.sim.t_us >= self._safe_deadline_us:
+            reason = "time bound"
+        else:
+            return
+        self.safing = False
+        self.statistics.made_safe += 1
+        self.statistics.safe_reason = reason
+
+    def safe_step(self) -> None:
+        """While ``safing``: one step of the simulator with the ESCs disarmed and nothing sent (no peer)."""
+        if not self.safing:
+            return
+        self.sim.set_actuators(self._zeros, armed=False)
+        self.sim.advance(self.config.step_us)
+        self.statistics.safing_steps += 1
+        self._absorb_samples(self.sim.sensor_samples())  # keep the sensor state current, send nothing
+        self._sensors.gps = None
+        self._check_safe()
 
     # ------------------------------------------------------------------ input
     def receive_data(self, data: bytes) -> None:
@@ -390,7 +438,9 @@ class HilSimulatorCore:
     # ------------------------------------------------------------------ stepping
     @property
     def waiting_for(self) -> str | None:
-        """Why no step may run now: "autopilot", "actuators", "boot_bound"; None when ready."""
+        """Why no step may run now: "safing", "autopilot", "actuators", "boot_bound"; None when ready."""
+        if self.safing:
+            return "safing"
         if not self.autopilot_seen:
             return "autopilot"
         if not self.config.lockstep or self._credit:

@@ -1034,15 +1034,15 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
         ep = parse_endpoint(args.connect, 14540)
         if ep.scheme != "udp":
             raise ValueError(f"--connect {args.connect!r}: expected udp://HOST:PORT")
+        exposed = exposure_warning(ep.host, "--connect")
+        if exposed:
+            say(exposed)
         scenario = load_scenario(args.scenario, args.overrides)
         key_file = getattr(args, "signing_key_file", None)
         key = load_signing_key(key_file)  # errors name the file or the variable, never the key
     except (ValueError, OSError, ScenarioError) as e:
         say(str(e))
         return 2
-    exposed = exposure_warning(ep.host, "--connect")
-    if exposed:
-        say(exposed)
     signing = None
     if key is not None:
         signing = SigningConfig(key, clock=time.time)

@@ -26,7 +26,9 @@ first second or so of simulator time). ``--wind-clock sim`` (default) keeps
 ``wind(t)``.
 
 One autopilot at a time: while one is connected, another connection is
-refused at once and counted (``transport.refused_connections``). When the
+refused within 0.1 s and counted (``transport.refused_connections``; the
+grace tells a restarting PX4, whose old connection's EOF may still be on its
+way, from a second peer: transport.py). When the
 autopilot leaves, its motors are stopped through the disarmed ESC and the
 simulator keeps stepping, sending nothing, until the vehicle is on the ground
 (or crashed, or ``HilConfig.safe_timeout_us`` of simulator time has passed:
