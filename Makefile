@@ -6,7 +6,7 @@ SCENARIO ?= scenarios/paper_simulink.yaml
 MODE     ?= mock
 RUN_ARGS ?=
 
-.PHONY: run test setup bench clean
+.PHONY: run test setup bench clean replicate
 
 # (Re)create the virtual environment and install the project when pyproject.toml changes.
 $(BIN)/.installed: pyproject.toml
@@ -26,6 +26,14 @@ run: setup
 test: setup
 	@$(BIN)/python -m pytest -q; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "make test: no tests were collected" >&2; exit 1; fi; exit $$rc
+
+# Every experiment of the paper's Section 5 (5.2 with three controllers, 5.3 through PX4 when
+# QUADLINK_PX4_SITL is set, the mock otherwise, the sensitivity rows), one document:
+# $(REPLICATE_OUT)/replication.md. REPLICATE_ARGS=--quick for 4 s flights (a smoke check).
+REPLICATE_OUT  ?= runs/replicate
+REPLICATE_ARGS ?=
+replicate: setup
+	$(BIN)/quadlink replicate --out $(REPLICATE_OUT) $(REPLICATE_ARGS)
 
 bench: setup
 	$(BIN)/python -m bridge.bench

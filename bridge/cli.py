@@ -4,7 +4,9 @@
     quadlink validate SCENARIO [--set ...]
     quadlink compare SCENARIO --controllers robust,nominal,px4_pid [--out DIR] [--seed N] [--set ...]
     quadlink sim | autopilot | offboard | proxy ...   (MAVLink programs, see their --help)
-    quadlink bench                              (speed ratios measured side by side)
+    quadlink bench [--quick] [--json [PATH]]    (speed ratios measured side by side)
+    quadlink campaign SCENARIO --samples N --vary KEY=uniform(A,B) ... --out DIR   (Monte-Carlo on Dask)
+    quadlink replicate [--out DIR] [--quick]    (every experiment of the paper's Section 5, one document)
 
 Exit codes: 0 every expectation holds, 1 the run completed but an expectation
 failed (or it crashed/failed), 2 bad input (the message names file, key path,
@@ -71,6 +73,10 @@ def _parser() -> argparse.ArgumentParser:
     for name in ("sim", "autopilot", "offboard", "proxy"):
         sub.add_parser(name, help=f"MAVLink {name} program (quadlink {name} --help)", add_help=False)
     sub.add_parser("bench", help="benchmark: speed ratios measured side by side", add_help=False)
+    sub.add_parser("campaign", help="Monte-Carlo campaign of a scenario on Dask (quadlink campaign --help)",
+                   add_help=False)
+    sub.add_parser("replicate", help="fly every experiment of the paper's Section 5 and write replication.md "
+                                     "(quadlink replicate --help)", add_help=False)
     return ap
 
 
@@ -90,7 +96,7 @@ def _load(args: argparse.Namespace):
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] in ("sim", "autopilot", "offboard", "proxy", "bench"):
+    if argv and argv[0] in ("sim", "autopilot", "offboard", "proxy", "bench", "campaign", "replicate"):
         return _delegate(argv[0], argv[1:])
     args = _parser().parse_args(argv)
     from .scenario import ScenarioError
@@ -165,6 +171,14 @@ def _delegate(command: str, argv: list[str]) -> int:
         from .bench import main as bench_main
 
         return bench_main(argv)
+    if command == "campaign":
+        from .campaign import main as campaign_main
+
+        return campaign_main(argv)
+    if command == "replicate":
+        from .replicate import main as replicate_main
+
+        return replicate_main(argv)
     if command == "sim":
         from .mavlink.sim_server import cli_main
     elif command == "autopilot":

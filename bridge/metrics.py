@@ -20,7 +20,28 @@ Definitions (the replication's own figures, equations.md section 8):
   ``None`` for an axis without a step.
 - motor and current errors are RMS over all motors after the first second.
 - estimator error: RMS of ``xi2_c - delta_c`` after ``convergence_time_s``
-  (default 2 s) for every channel c with both columns.
+  (default 2 s) for every channel c with both columns; the ESC's estimators
+  (``esc_estimator_rms_error_omega_rad_s2``: ``xi_omega2_i - delta_omega_i``,
+  ``esc_estimator_rms_error_i_A_s``: ``xi_i2_i - delta_i_i``, over all
+  motors) next to the standard deviation of the delta they estimate
+  (``esc_delta_*_std_*``), so that an error can be read against the size of
+  what is estimated (Figs. 13-14).
+
+Honest figures (issue 10): the log's ``*_ref_m`` is the *shaped* reference,
+which the vehicle tracks within millimetres while the reference itself lags
+the commanded step by seconds. So:
+
+- ``raw_target_m`` (``raw_target_series``): the unshaped target the scenario
+  commands (a step: ``start_m`` before ``t0_s``, ``target_m`` from then on);
+  ``rms_position_error_raw_m`` and ``final_position_error_raw_m`` are the
+  errors against it (None when the reference has no unshaped form, e.g. a
+  circle). The RMS against the raw target is dominated by the reference
+  filter's own delay: it says how fast the commanded move is, not how well
+  it is tracked.
+- ``reference_settling_time_s``: when the shaped reference itself enters the
+  settling band for good (same band, same onset, max over the stepped axes);
+  ``settling_time_s`` is the vehicle's; ``settling_lag_s`` = vehicle minus
+  reference, the part of the settling time the controller is responsible for.
 """
 
 from __future__ import annotations
@@ -30,6 +51,8 @@ from collections.abc import Iterable, Mapping
 from typing import Any
 
 import numpy as np
+
+from controllers.reference import ReferenceConfig
 
 AXES = ("x", "y", "z")
 ESTIMATOR_CHANNELS = ("x", "y", "z", "phi", "theta", "psi")
@@ -95,9 +118,47 @@ def _settling_axis(t: np.ndarray, pos: np.ndarray, ref: np.ndarray, fraction: fl
     return max(0.0, t_settle - t_onset), t_settle, overshoot
 
 
+def raw_target_series(reference: ReferenceConfig, t_s: np.ndarray) -> np.ndarray | None:
+    """(n, 3) unshaped target [m] at the times ``t_s``: what the scenario commands before shaping.
+
+    step, min_jerk: ``start_m`` before ``t0_s``, ``target_m`` from ``t0_s`` on
+    (the paper's x_ref = y_ref = z_ref = 1 m step). waypoints: the waypoint the
+    reference is heading for (the next one whose time is still ahead; the last
+    one after it). circle: None (the circle is the target; there is nothing
+    unshaped to compare with).
+    """
+    t = np.asarray(t_s, dtype=float)
+    if reference.type in ("step", "min_jerk"):
+        out = np.empty((t.size, 3))
+        after = t >= reference.t0_s
+        out[:] = np.asarray(reference.start_m, float)
+        out[after] = np.asarray(reference.target_m, float)
+        return out
+    if reference.type == "waypoints" and reference.waypoints:
+        times = np.array([w[0] for w in reference.waypoints], float)
+        pts = np.array([w[1:4] for w in reference.waypoints], float)
+        k = np.searchsorted(times, t, side="right")  # first waypoint strictly ahead of t
+        return pts[np.minimum(k, len(times) - 1)]
+    return None
+
+
+def _band_entry(t: np.ndarray, y: np.ndarray, r_final: float, band: float) -> float | None:
+    """First time after which |y - r_final| stays <= band (NaN counts as outside); None if it never does."""
+    outside = ~(np.abs(y - r_final) <= band)
+    if outside[-1]:
+        return None
+    idx = np.nonzero(outside)[0]
+    return float(t[int(idx[-1]) + 1 if idx.size else 0])
+
+
 def compute_metrics(log: Mapping[str, np.ndarray], *, settle_band_fraction: float = 0.02,
-                    convergence_time_s: float | None = None) -> dict[str, Any]:
-    """Scalar metrics of one run (see the module docstring); values are float, bool, int or None."""
+                    convergence_time_s: float | None = None,
+                    raw_target_m: np.ndarray | None = None) -> dict[str, Any]:
+    """Scalar metrics of one run (see the module docstring); values are float, bool, int or None.
+
+    ``raw_target_m``: (n, 3) unshaped target per log row (``raw_target_series``)
+    or None; the ``*_raw_m`` metrics are None without it.
+    """
     conv_s = DEFAULT_CONVERGENCE_TIME_S if convergence_time_s is None else float(convergence_time_s)
     t = np.asarray(log.get("t_s", np.empty(0)), dtype=float)
     n = int(t.size)
@@ -119,14 +180,26 @@ def compute_metrics(log: Mapping[str, np.ndarray], *, settle_band_fraction: floa
         enorm = None
         m["final_position_error_m"] = None
         m["rms_position_error_m"] = None
+    # --- against the unshaped target (module docstring, "Honest figures")
+    raw = None if raw_target_m is None else np.asarray(raw_target_m, dtype=float)
+    if n and raw is not None and raw.shape == (n, 3) and all(f"{a}_m" in log for a in AXES):
+        p = np.column_stack([np.asarray(log[f"{a}_m"], float) for a in AXES])
+        eraw = np.sqrt(np.sum((p - raw) ** 2, axis=1))
+        m["final_position_error_raw_m"] = _num(eraw[-1])
+        m["rms_position_error_raw_m"] = _rms(eraw)
+    else:
+        m["final_position_error_raw_m"] = None
+        m["rms_position_error_raw_m"] = None
 
     # --- settling and overshoot
     settle: dict[str, float | None] = {}
     settle_abs: list[float | None] = []
+    ref_settle: list[float | None] = []
     for a in AXES:
         pos, ref = log.get(f"{a}_m"), log.get(f"{a}_ref_m")
         if n and pos is not None and ref is not None:
-            dur, t_abs, ov = _settling_axis(t, np.asarray(pos, float), np.asarray(ref, float), settle_band_fraction)
+            ref_a = np.asarray(ref, float)
+            dur, t_abs, ov = _settling_axis(t, np.asarray(pos, float), ref_a, settle_band_fraction)
             stepped = abs(float(ref[-1]) - float(ref[0])) > STEP_EPS_M
         else:
             dur, t_abs, ov, stepped = None, None, None, False
@@ -135,6 +208,16 @@ def compute_metrics(log: Mapping[str, np.ndarray], *, settle_band_fraction: floa
         if stepped:
             settle[a] = dur
             settle_abs.append(t_abs)
+            # The shaped reference's own settling, same band and onset as the vehicle's.
+            r0, rf = float(ref_a[0]), float(ref_a[-1])
+            moved = np.nonzero(np.abs(ref_a - r0) > STEP_EPS_M)[0]
+            t_on = float(t[moved[0]]) if moved.size else float(t[0])
+            t_r = _band_entry(t, ref_a, rf, settle_band_fraction * abs(rf - r0))
+            ref_settle.append(None if t_r is None else max(0.0, t_r - t_on))
+    if ref_settle and all(v is not None for v in ref_settle):
+        m["reference_settling_time_s"] = _num(max(v for v in ref_settle if v is not None))
+    else:
+        m["reference_settling_time_s"] = None
     if settle and all(v is not None for v in settle.values()):
         m["settling_time_s"] = _num(max(v for v in settle.values() if v is not None))
         t_settled = max(v for v in settle_abs if v is not None)
@@ -144,6 +227,8 @@ def compute_metrics(log: Mapping[str, np.ndarray], *, settle_band_fraction: floa
     else:
         m["settling_time_s"] = None
         m["max_position_error_after_settling_m"] = None
+    ts, tr_ = m["settling_time_s"], m["reference_settling_time_s"]
+    m["settling_lag_s"] = _num(ts - tr_) if ts is not None and tr_ is not None else None
 
     # --- motors (after the first second)
     late = t >= t0 + TRANSIENT_SKIP_S if n else np.zeros(0, bool)
@@ -194,6 +279,18 @@ def compute_metrics(log: Mapping[str, np.ndarray], *, settle_band_fraction: floa
         if f"xi2_{ch}" in log and f"delta_{ch}" in log:
             d = np.asarray(log[f"xi2_{ch}"], float) - np.asarray(log[f"delta_{ch}"], float)
             m[f"estimator_rms_error_{ch}"] = _rms(d[conv]) if n and conv.any() else None
+    # --- the ESC's super-twisting estimators: xi_2 -> delta over all motors (equations.md section 7)
+    for key, xi, delta, unit in (("omega", "xi_omega2_", "delta_omega_", "rad_s2"), ("i", "xi_i2_", "delta_i_", "A_s")):
+        idx = [i for i in _motor_indices(log, xi, "") if f"{delta}{i}" in log]
+        if n and idx and conv.any():
+            xs = np.concatenate([np.asarray(log[f"{xi}{i}"], float)[conv] for i in idx])
+            ds = np.concatenate([np.asarray(log[f"{delta}{i}"], float)[conv] for i in idx])
+            ok = np.isfinite(ds)
+            m[f"esc_estimator_rms_error_{key}_{unit}"] = _rms(xs - ds)
+            m[f"esc_delta_{key}_std_{unit}"] = _num(np.std(ds[ok])) if ok.any() else None
+        else:
+            m[f"esc_estimator_rms_error_{key}_{unit}"] = None
+            m[f"esc_delta_{key}_std_{unit}"] = None
     return m
 
 

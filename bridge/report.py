@@ -806,7 +806,7 @@ def _guarded(key: str, draw: Callable[[], FigureResult]) -> FigureResult:
 # ----------------------------------------------------------------------------- markdown
 
 def _unit(name: str) -> str:
-    for suffix, unit in (("_rad_s", "rad/s"), ("_pct", "%"), ("_deg", "deg"), ("_J", "J"), ("_A", "A"),
+    for suffix, unit in (("_rad_s2", "rad/s^2"), ("_A_s", "A/s"), ("_rad_s", "rad/s"), ("_pct", "%"), ("_deg", "deg"), ("_J", "J"), ("_A", "A"),
                          ("_s", "s"), ("_m", "m")):
         if name.endswith(suffix):
             return unit
@@ -838,7 +838,8 @@ def _cell(s: str) -> str:
 
 
 METRIC_ORDER = (
-    "final_position_error_m", "rms_position_error_m", "max_position_error_after_settling_m", "settling_time_s",
+    "final_position_error_m", "rms_position_error_m", "final_position_error_raw_m", "rms_position_error_raw_m",
+    "max_position_error_after_settling_m", "settling_time_s", "reference_settling_time_s", "settling_lag_s",
     "settling_time_x_s", "settling_time_y_s", "settling_time_z_s",
     "overshoot_x_pct", "overshoot_y_pct", "overshoot_z_pct",
     "rms_error_x", "rms_error_y", "rms_error_z", "final_error_x", "final_error_y", "final_error_z",
@@ -974,9 +975,50 @@ def write_report(out_dir: str | os.PathLike[str], summary: Mapping[str, Any], fi
             lines += [f"*Note: {note}*", ""]
     if skipped:
         lines += ["### Figures not drawn", ""] + skipped + [""]
+    lines += faults_section(summary)
     path = out / "report.md"
     path.write_text("\n".join(lines), encoding="utf-8")
     return path
+
+
+def faults_section(summary: Mapping[str, Any]) -> list[str]:
+    """``## Faults`` of a run with ``summary["faults"]`` (bridge.faults): per link what was configured and
+    what the proxy did, per direction; then the failsafes and how the flight ended. Empty without faults."""
+    faults = summary.get("faults")
+    if not isinstance(faults, Mapping) or not faults:
+        return []
+    out = ["## Faults", ""]
+    counts = ("received", "sent", "dropped", "outage_dropped", "outage_held", "corrupted", "duplicated",
+              "reordered", "delayed", "delay_mean_ms")
+    for link, f in faults.items():
+        cfg = f.get("config") or {}
+        shown = ", ".join(f"{k} {fmt_value(v)}" for k, v in cfg.items()
+                          if v not in (None, 0, 0.0) and not (k == "burst_length" and v == 1.0))
+        out += [f"### {_cell(str(link))}", "", f"Configured: {shown or 'nothing'} (seed {fmt_value(f.get('seed'))})."]
+        if not f.get("applied"):
+            out += ["", f"Not applied: {_cell(str(f.get('note') or ''))}", ""]
+            continue
+        dirs = f.get("directions") or {}
+        out += ["", "| direction | " + " | ".join(counts) + " |", "|---|" + "---:|" * len(counts)]
+        for d, st in dirs.items():
+            out.append(f"| {_cell(str(d))} | " + " | ".join(fmt_value(st.get(k)) for k in counts) + " |")
+        o = f.get("outage")
+        if o:
+            out += ["", f"Outage configured {fmt_value(o.get('configured_s'))} s of vehicle time; seen from "
+                    f"{fmt_value(o.get('started_vehicle_s'))} s to {fmt_value(o.get('ended_vehicle_s'))} s."]
+        out.append("")
+    flight = summary.get("flight") if isinstance(summary.get("flight"), Mapping) else {}
+    out += [f"Flight ended: **{fmt_value(summary.get('flight_end'))}**; autopilot failsafes: "
+            f"{fmt_value(flight.get('failsafes'))}; companion: {fmt_value(flight.get('companion_result'))}.", ""]
+    events = [e for e in (flight.get("vehicle_events") or []) if isinstance(e, Mapping)]
+    if events:
+        out += ["| vehicle time [s] | event | mode / text |", "|---:|---|---|"]
+        for e in events:
+            what = e.get("text") if e.get("event") == "statustext" else (
+                f"{e.get('mode')}{' armed' if e.get('armed') else ''}{' failsafe' if e.get('failsafe') else ''}")
+            out.append(f"| {fmt_value(e.get('vehicle_time_s'))} | {_cell(str(e.get('event')))} | {_cell(str(what))} |")
+        out.append("")
+    return out
 
 
 # ----------------------------------------------------------------------------- comparison
@@ -1090,3 +1132,103 @@ def write_comparison(out_dir: str | os.PathLike[str],
     path = out / "compare.md"
     path.write_text("\n".join(lines), encoding="utf-8")
     return path
+
+
+# ----------------------------------------------------------------------------- replication figures
+# Used by bridge.replicate (``quadlink replicate``): figures beyond one run's Figures 4-14, drawn from
+# series the replication extracts from several runs (each a few (n,) arrays, not whole logs).
+
+def draw_fig15(log: Mapping[str, np.ndarray], out_dir: str | os.PathLike[str], *, through: str,
+               key: str = "fig15_position_5_3") -> FigureResult:
+    """Paper Fig. 15 (Section 5.3) from any run's log: (a-c) position and reference, (d-f) e = p - p_ref.
+
+    ``through`` names the autopilot in the loop ("PX4 v1.13.3 SITL (lockstep, rates)", "the mock
+    autopilot"); the title says it, so a mock run is never shown as PX4's.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    title = f"Fig. 15: position and tracking error through {through}"
+    need = [f"{a}_m" for a in AXES] + [f"{a}_ref_m" for a in AXES]
+    if not _has(log, "t_s", *need):
+        return FigureResult(key, title, None, "position/reference columns absent in log.csv")
+    t = _arr(log, "t_s")
+    fig, ax = _new_figure(2, 3, title)
+    for j, a in enumerate(AXES):
+        p, r = _arr(log, f"{a}_m"), _arr(log, f"{a}_ref_m")
+        _plot(ax[0, j], t, p, MEAS, f"${a}_1$")
+        _plot(ax[0, j], t, r, REF, f"${a}_{{1,ref}}$")
+        _finish(ax[0, j], f"{a} [m]", legend=True)
+        ax[0, j].set_title(f"({'abc'[j]}) position {a}")
+        e = _arr(log, f"e{a}_m") if _has(log, f"e{a}_m") else p - r
+        _plot(ax[1, j], t, e, MEAS)
+        _finish(ax[1, j], f"$e_{a}$ [m]")
+        ax[1, j].set_title(f"({'def'[j]}) $e_{a} = {a}_1 - {a}_{{1,ref}}$")
+    return FigureResult(key, title, _save(fig, out, key))
+
+
+def draw_raw_target_error(log: Mapping[str, np.ndarray], raw_target_m: np.ndarray,
+                          out_dir: str | os.PathLike[str], key: str = "fig06b_raw_target") -> FigureResult:
+    """Fig. 6 against both references: position with the shaped reference and the raw target (a-c),
+    and the error to each (d-f). ``raw_target_m``: (n, 3), ``bridge.metrics.raw_target_series``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    title = "Fig. 6 (b): errors against the shaped reference and against the raw step target"
+    raw = np.asarray(raw_target_m, dtype=float)
+    need = [f"{a}_m" for a in AXES] + [f"{a}_ref_m" for a in AXES]
+    if not _has(log, "t_s", *need) or raw.shape != (_arr(log, "t_s").size, 3):
+        return FigureResult(key, title, None, "position/reference columns or the raw target absent")
+    t = _arr(log, "t_s")
+    fig, ax = _new_figure(2, 3, title)
+    for j, a in enumerate(AXES):
+        p, r = _arr(log, f"{a}_m"), _arr(log, f"{a}_ref_m")
+        _plot(ax[0, j], t, p, MEAS, f"${a}_1$")
+        _plot(ax[0, j], t, r, REF, "shaped reference")
+        _plot(ax[0, j], t, raw[:, j], {"color": "tab:blue", "linestyle": ":", "linewidth": 1.2}, "raw target")
+        _finish(ax[0, j], f"{a} [m]", legend=True)
+        ax[0, j].set_title(f"({'abc'[j]}) {a}")
+        _plot(ax[1, j], t, p - r, MEAS, "to the shaped reference")
+        _plot(ax[1, j], t, p - raw[:, j], {"color": "tab:blue", "linewidth": 1.0}, "to the raw target")
+        ax[1, j].set_yscale("symlog", linthresh=1e-4)
+        _finish(ax[1, j], f"$e_{a}$ [m] (symlog)", legend=True)
+        ax[1, j].set_title(f"({'def'[j]}) error in {a}")
+    return FigureResult(key, title, _save(fig, out, key))
+
+
+def draw_error_norms(series: Sequence[tuple[str, np.ndarray, np.ndarray]], out_dir: str | os.PathLike[str],
+                     key: str, title: str, ylabel: str = "|p - p_ref| [m]") -> FigureResult:
+    """Several runs' error norms over time on a log scale: ``series`` = (label, t [s], |e| [m])."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    usable = [(lab, np.asarray(t, float), np.asarray(e, float)) for lab, t, e in series
+              if np.asarray(t).size and np.isfinite(np.asarray(e, float)).any()]
+    if not usable:
+        return FigureResult(key, title, None, "no run with a position error")
+    fig, ax = _new_figure(1, 1, title, width=9.0)
+    for k, (lab, t, e) in enumerate(usable):
+        _plot(ax[0, 0], t, np.maximum(e, 1e-7), {"color": f"C{k}", "linewidth": 0.9}, lab)
+    ax[0, 0].set_yscale("log")
+    _finish(ax[0, 0], ylabel, legend=True)
+    return FigureResult(key, title, _save(fig, out, key))
+
+
+def draw_estimate_panels(panels: Sequence[tuple[str, np.ndarray, np.ndarray, str, np.ndarray, str, str]],
+                         out_dir: str | os.PathLike[str], key: str, title: str, cols: int = 2) -> FigureResult:
+    """A grid of estimator-vs-truth panels in the paper's style (estimate black, truth red dash-dot).
+
+    Each panel: (title, t [s], estimate, estimate label, truth, truth label, y label).
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if not panels:
+        return FigureResult(key, title, None, "no panels")
+    rows = math.ceil(len(panels) / cols)
+    fig, ax = _new_figure(rows, cols, title)
+    for k, (ptitle, t, est, est_lab, truth, truth_lab, ylab) in enumerate(panels):
+        a = ax[k // cols, k % cols]
+        _plot(a, np.asarray(t, float), np.asarray(truth, float), REF, truth_lab)
+        _plot(a, np.asarray(t, float), np.asarray(est, float), MEAS, est_lab)
+        _finish(a, ylab, legend=True)
+        a.set_title(ptitle, fontsize="medium")
+    for k in range(len(panels), rows * cols):
+        ax[k // cols, k % cols].set_visible(False)
+    return FigureResult(key, title, _save(fig, out, key))

@@ -35,7 +35,7 @@ from sim.simulator import Simulator
 from sim.wind import make_wind
 
 from .logging import LogWriter, read_log, standard_columns
-from .metrics import compute_metrics, evaluate_expectations
+from .metrics import compute_metrics, evaluate_expectations, raw_target_series
 from .scenario import Scenario
 
 CHANNELS = ("x", "y", "z", "phi", "theta", "psi")
@@ -179,6 +179,11 @@ def run_inprocess(scenario: Scenario, out_dir: str | os.PathLike[str] | None = N
     columns += delta_cols + motor_cols
     log_path = out / "log.csv"
     log = LogWriter(log_path, columns)
+    # The truth carries the wind and drag held over the physics step that ended
+    # at t; the t = 0 row has no such step (reset leaves them at 0), so it takes
+    # those of the first step, which starts at t = 0 (read after that step).
+    wind_cols = slice(columns.index("wind_vx_m_s"), columns.index("wind_Tz_N_m") + 1)
+    phys_us = sim.physics_period_us
     n_std, n_tel = len(standard_columns(n)), len(tel_names)
     row = np.zeros(len(columns))
     pending = np.zeros(len(columns))
@@ -239,7 +244,13 @@ def run_inprocess(scenario: Scenario, out_dir: str | os.PathLike[str] | None = N
             if k == n_steps:
                 break
             sim.set_actuators(cmd.u, armed=True)
-            sim.advance(period_us)
+            if k == 0:  # the t = 0 row gets the wind of the step that starts at t = 0 (above)
+                sim.advance(phys_us)
+                pending[wind_cols] = (*tr.wind_velocity_m_s, *tr.aero_force_N, *tr.aero_torque_N_m)
+                if period_us > phys_us:
+                    sim.advance(period_us - phys_us)
+            else:
+                sim.advance(period_us)
             bar.update(sim.t_us * 1e-6)
     except KeyboardInterrupt:
         status, error = "interrupted", "interrupted by the user (Ctrl-C)"
@@ -298,7 +309,9 @@ def _fill_row(row: np.ndarray, t_s: float, tr, ref: FlatReference, cmd, tel: np.
 def summarize(scenario: Scenario, out: Path, status: str, error: str, wall_s: float, sim_s: float,
               crash_reason: str, extra: dict[str, Any] | None = None) -> dict[str, Any]:
     log = read_log(out / "log.csv")
-    metrics = compute_metrics(log)
+    t_log = log.get("t_s")
+    raw = raw_target_series(scenario.reference, t_log) if t_log is not None else None
+    metrics = compute_metrics(log, raw_target_m=raw)
     metrics["crashed"] = status == "crashed"
     metrics["completed"] = status in ("completed", "crashed")
     metrics["real_time_factor"] = sim_s / wall_s if wall_s > 0 else None

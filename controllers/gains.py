@@ -213,7 +213,18 @@ class LargeSignalGains:
 
     @classmethod
     def linear(cls) -> "LargeSignalGains":
-        """The paper's law: no shaping, no governor, rate and integrator limits out of reach."""
+        """The paper's law: no shaping, no governor, rate and integrator limits out of reach.
+
+        Scenario form (``controller.outer.large_signal``): ``{shaping: linear,
+        governor_rate_rad_s: 0.0, max_rate_rad_s: 1000.0, max_yaw_rate_rad_s:
+        1000.0, integrator_clip_xy_m: 1000.0}`` (scenarios/paper_simulink_paper_law.yaml).
+        With the ground hold this used to crash paper_simulink.yaml at 2.6 s
+        (80 deg): the hold levelled the tilt references on the ground and, with
+        no governor, every lift-off stepped them back to the demand (six
+        lift-offs in 0.1 s). Fixed in controllers.outer_loop (no levelling
+        without the governor, "Ground hold"); it now ends 0.26 mm off
+        (1.21 mm RMS), 0.25 mm (1.27 mm) without the hold.
+        """
         return cls(shaping="linear", governor_rate_rad_s=0.0, max_rate_rad_s=1.0e3, max_yaw_rate_rad_s=1.0e3,
                    integrator_clip_xy_m=1.0e3)
 
@@ -248,7 +259,8 @@ class OuterLoopGains:
     large_signal: the shaping, limits and reference governor that keep the
     demands within the vehicle's authority (LargeSignalGains). ground_hold:
     while the measurement says landed, hold every integrator and estimator, keep the attitude references
-    level and the heading where it is, and let the thrust follow the
+    level (with the reference governor; without it they stay continuous, so that
+    lift-off steps nothing) and the heading where it is, and let the thrust follow the
     reference (controllers.outer_loop, "Ground hold").
     """
 

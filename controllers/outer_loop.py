@@ -95,8 +95,11 @@ recover with both (peak tilt 5.7 deg for the roll offset with both; 5.6 deg
 with the paper's law, 4.0 deg with the defaults for the position offset).
 Full simulator: strong_wind.yaml (35 km/h Dryden, +-20 % parameters) crashes at 1.2 s with the
 paper's law and ends 1.7 mm off with the defaults; paper_simulink.yaml ends
-0.2 mm off with the paper's law (no ground hold) and < 0.1 mm with the
-defaults.
+0.26 mm off (1.21 mm RMS) with the paper's law and the ground hold (0.25 mm,
+1.27 mm without the hold) and 0.05 mm (2.19 mm RMS) with the defaults: the
+paper's law tracks the shaped reference more closely there but keeps a motor
+saturated for 1.8 s of the 20 (its Levant differentiator on the raw tilt
+reference; docs/replication.md).
 
 Ground hold (``FrameMeasurement.landed``, gains.ground_hold): while the
 vehicle rests on the ground the gear holds it level, so a tilt or heading
@@ -105,12 +108,25 @@ to the ground reaction: xi_z2 -> g - U1/m, xi_x2 -> -F_x/m for the held wind
 force) would only wind up: the take-off would start with a controller tuned
 to the ground. While landed the controller holds every integrator and
 estimator (xi_2 kept, xi_1 restarted at e_2 so that lift-off is bumpless),
-keeps the tilt references level (governor, or differentiator, at rest) and the
+keeps the tilt references level (the governor at rest) and the
 heading where it is, and lets U1 follow the z reference through the
 proportional terms: the vehicle lifts off once the reference has climbed
 enough (strong_wind.yaml: at t = 0.238 s, z_ref = 13 mm) and the hold ends at
-that sample. With thrust near weight a vertical gust can set the vehicle down
-again (strong_wind.yaml: once, for 6 ms, 4 ms after lift-off); the hold then
+that sample. Without the governor (``LargeSignalGains.linear()``, the
+paper's law) the tilt references are *not* levelled on the ground: the
+governor is what turns the step from level back to the demand at lift-off
+into a feasible ramp, and without it that step went straight into a law
+that is linear only below ~0.01 rad. That was a bug (fixed): paper_simulink.yaml
+with the paper's law and the hold lifted off six times in 0.1 s (each
+touch-down levelled the references, each lift-off stepped them back by
+1-2 deg and saturated three motors), then rocked with growing amplitude
+and crashed at 2.6 s at 80 deg of tilt (nominal controller: 3.0 s). Now the
+references (and the Levant or filtered differentiator) stay continuous
+through lift-off while the integrators and estimators are held as before:
+it ends 0.26 mm off, 1.21 mm RMS (no hold: 0.25 mm, 1.27 mm; nominal
+1.92 mm). The roll/pitch torques that this demands against the gear are
+harmless there (the gear holds the frame level). With thrust near weight a
+vertical gust can set the vehicle down again (strong_wind.yaml: once, for 6 ms, 4 ms after lift-off); the hold then
 applies again at once, and the governor restarts from level at the next
 lift-off. Measured, delaying the hold after a touch-down instead (a land
 detector's trigger time of 0.1 s) was worse: the vehicle spent 95 ms on the
@@ -421,9 +437,11 @@ class NominalController:
         nuy = dy2d - hy - ky02 * I2[1] - xi2[1]
 
         # --- tilt references through their sines ---------------------------
-        if landed:
+        if landed and self._governor:
             # On the ground the frame is held level: a tilt demand cannot be met
             # and would only wind up the attitude loop (module docstring, ground hold).
+            # Only with the governor, which turns the step back to the demand at
+            # lift-off into a feasible ramp; without it the demand stays continuous.
             s_td = s_fd = 0.0
         elif self._paper_tilt:
             den_t = cf * cs * U1
@@ -474,9 +492,9 @@ class NominalController:
             gs[2], gs[3] = x1 + h * x2, v2
             s_td, ds_td, dds_td = x1, x2, (v2 - x2) / h
         else:
+            # No governor: the differentiator keeps running on the ground too, so
+            # the tracked tilt references have no step at lift-off (ground hold).
             diff = self.differentiator
-            if landed:
-                diff.reset()  # rest at level: a lift-off starts the differentiator from there
             diff.step((s_fd, s_td))
             if self._track_filtered:
                 # Command filter: track the filter's output, whose derivatives are exact.

@@ -88,14 +88,18 @@ esc:
 motor_loop:
   k_omega: 30.0  # paper
   k0_omega: 200.0  # not in the paper: s^2 + 30 s + 200 has roots -10, -20 (real, Hurwitz)
-  k_i: 1000.0  # printed k_i = 1 gives a 1 s current time constant (eq.md 9): here it flies (2.0 mm final) but tracks the current with 2 A RMS error; 1000 puts the current loop well above the speed loop
+  k_i: 1000.0  # printed k_i = 1 gives a 1 s current time constant (eq.md 9): here it flies (2.0 mm final, but 315 mm RMS to the shaped reference, 0.35 A RMS current-tracking error after the first second; scenarios/paper_simulink_printed_ki.yaml); 1000 puts the current loop well above the speed loop
   k0_i: 10.0  # not in the paper (eq.md 9): s^2 + 1000 s + 10, Hurwitz, removes a constant current offset
-  # Super-twisting gains: the paper's printed values. They are slow (lambda_omega2
-  # = 5 rad/s^3 lets xi_omega2 move 5 rad/s^2 per second, so it barely follows
-  # the ~400 rad/s^2 disturbance of these variations at hover) and the PI does most of the
-  # rejecting; the run still lands within 1 mm. controllers.motor_loop's tuned
-  # defaults (450, 1.0e+5, 200, 2.0e+4; reasons there) are the ones to use
-  # beyond the paper's 5 % (strong_wind.yaml).
+  # Super-twisting gains: the paper's printed values. They are slow and the
+  # estimators of the paper's Figs. 13-14 do not converge with them: lambda_omega2
+  # = 5 rad/s^3 lets xi_omega2 move 5 rad/s^2 per second, so it ramps to 100 by
+  # t = 20 s while delta_omega is 381 +- 24 rad/s^2 (the 5 % variations at hover),
+  # and xi_i2 stays near 0 while delta_i (zero-mean, std ~10 A/s) moves at the
+  # millisecond scale. The speed PI does the rejecting; the run still lands within
+  # 0.1 mm. scenarios/paper_simulink_tuned_esc.yaml flies controllers.motor_loop's
+  # tuned defaults (450, 1.0e+5, 200, 2.0e+4; reasons there), with which xi_omega2
+  # follows delta_omega within ~10 rad/s^2 RMS (docs/replication.md, "Figs. 13-14");
+  # strong_wind.yaml uses them beyond the paper's 5 %.
   lambda_omega1: 10.0  # paper
   lambda_omega2: 5.0  # paper
   lambda_i1: 10.0  # paper
@@ -134,7 +138,12 @@ reference:
 
 controller:
   name: robust
-  wind_measured: true  # paper's assumption: the aerodynamic forces are measured (pitot tubes) and used by the law
+  # Paper's assumption: the aerodynamic forces are measured (pitot tubes) and used
+  # by the law. Its noise (the gust's 0.025 N term, fresh every millisecond) reaches
+  # the rotor-speed commands: omega - omega_ref RMS 14 rad/s here, 0.16 rad/s without
+  # the measurement. It is not what keeps the nominal controller flying: without it
+  # the nominal run ends 9.9 mm off (20.8 mm RMS) instead of 1.9 mm (docs/replication.md).
+  wind_measured: true
   state_source: truth
   outer:
     # Position channels (eq.md 5): k1, k2 are the paper's; the paper gives no
@@ -170,8 +179,18 @@ controller:
     min_thrust_fraction: 0.1  # not in the paper: keeps U1 > 0 (eq.md 5)
     tilt_mapping: paper  # the paper's sin(theta_d), sin(phi_d) formulas (valid here: yaw stays near 0)
 
-# The paper reports figures only; eq.md 9's independent simulation ended within
-# about 1 cm of (1, 1, 1) with the robust cascade.
+# The paper reports figures only (eq.md 8). Expectations within ~2-3x of what
+# this run measures, so that a regression fails CI (docs/replication.md; the
+# nominal and px4_pid controllers fail them, as they should). Measured, robust,
+# seed 0: in process final 0.052 mm, RMS 2.19 mm, peak tilt 7.2 deg; through
+# the mock (`make run`) 0.084 mm, 2.20 mm, 5.9 deg. The errors are to the
+# shaped reference; to the raw 1 m step the RMS is 394 mm (the shaping's own
+# ~3.8 s rise: summary.json rms_position_error_raw_m) and the vehicle settles
+# 28 ms after its reference (settling_lag_s). Files that extend this one
+# inherit the RMS and tilt bounds unless they set their own (step_no_wind
+# measures 2.8 mm and 10.0 deg, waypoints_square 1.9 mm and 4.3 deg).
 expect:
-  final_position_error_m: {max: 0.01}
+  final_position_error_m: {max: 0.00015}
+  rms_position_error_m: {max: 0.005}
+  peak_tilt_deg: {max: 14.0}
   crashed: {equals: false}

@@ -58,7 +58,7 @@ motor_loop:
 # does; measured again with these gains D_x,y,z = 6.8, 5.8, 50 m/s^3, and
 # larger lambda2 (25, 25, 200) moved it further (9.3, 8.2, 67) without a better
 # flight. With these gains, seed 0: RMS position error over 10-20 s 3.1 mm
-# against 6.4 mm with the paper's. The attitude channels keep the paper's
+# against 6.4 mm with the paper's (measured when these gains were chosen). The attitude channels keep the paper's
 # values: their delta is the ESC's lag behind its speed reference (D ~ 450
 # rad/s^3, std 6 rad/s^2), which an estimator inside the attitude loop would
 # only feed back.
@@ -70,7 +70,11 @@ controller:
       z: {lambda1: 15.0, lambda2: 80.0}
 
 expect:
-  # A comparison case rather than a pass mark: only that the vehicle survives
-  # and ends near the target (turbulence keeps moving it).
-  final_position_error_m: {max: 0.10}
+  # A comparison case (the nominal and px4_pid controllers fail it); the bounds
+  # cover what the robust controller measures over seeds 0-4 (final 1.3-8.7 mm,
+  # RMS 20-27 mm, peak tilt 16.8-20.4 deg: seed 4 reaches 20.4; seed 0 1.8 mm,
+  # 26 mm, 19.6 deg) with a factor ~2 on the worst seed, so that a regression fails.
+  final_position_error_m: {max: 0.02}
+  rms_position_error_m: {max: 0.05}
+  peak_tilt_deg: {max: 30.0}
   crashed: {equals: false}

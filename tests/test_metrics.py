@@ -178,3 +178,72 @@ def test_expectations_pass_fail_and_missing_metrics():
     assert rows[5]["note"] == "unknown metric"
     assert evaluate_expectations({"crashed": True}, [Exp("crashed", equals=False)])[0]["pass"] is False
     json.dumps(rows, allow_nan=False)
+
+
+# --- honest figures: the raw target, the reference's own settling, the ESC estimators (issue 10)
+
+from bridge.metrics import raw_target_series  # noqa: E402
+from controllers.reference import ReferenceConfig, Step  # noqa: E402
+
+
+def _shaped_step_log(duration_s: float, lag_s: float = 0.0, w: float = 2.0) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """x, y, z follow the paper's shaped unit step (w^3/(s+w)^3), the vehicle ``lag_s`` behind it."""
+    t = _time(duration_s)
+    step = Step((1.0, 1.0, 1.0), 0.0, bandwidth_rad_s=w)
+    ref = np.array([step.sample(tk).position_m for tk in t])
+    veh = np.array([step.sample(tk - lag_s).position_m for tk in t])
+    cols = {f"{a}_ref_m": ref[:, j] for j, a in enumerate("xyz")} | {f"{a}_m": veh[:, j] for j, a in enumerate("xyz")}
+    return make_log(duration_s, **cols), t
+
+
+def test_raw_target_of_a_step_is_the_commanded_step_and_waypoints_the_next_corner():
+    t = np.array([0.0, 0.5, 1.0, 2.0])
+    step = raw_target_series(ReferenceConfig(type="step", start_m=(0.0, 0.0, 0.0), target_m=(1.0, 2.0, 3.0), t0_s=1.0), t)
+    np.testing.assert_array_equal(step, [[0, 0, 0], [0, 0, 0], [1, 2, 3], [1, 2, 3]])
+    wp = ReferenceConfig(type="waypoints", waypoints=((0.0, 0, 0, 0, 0), (1.0, 0, 0, 1, 0), (3.0, 2, 0, 1, 0)))
+    np.testing.assert_array_equal(raw_target_series(wp, np.array([0.0, 0.5, 1.0, 2.0, 5.0])),
+                                  [[0, 0, 1], [0, 0, 1], [2, 0, 1], [2, 0, 1], [2, 0, 1]])
+    assert raw_target_series(ReferenceConfig(type="circle"), t) is None  # the circle is its own target
+
+
+def test_error_to_the_raw_step_is_the_shaping_delay_while_the_shaped_error_is_zero():
+    log, t = _shaped_step_log(10.0)
+    raw = raw_target_series(ReferenceConfig(), t)  # the paper's step to (1, 1, 1) at t = 0
+    m = compute_metrics(log, raw_target_m=raw)
+    assert m["rms_position_error_m"] == 0.0 and m["final_position_error_m"] == 0.0
+    # |p - target| = sqrt(3) (1 - s(t)): its RMS is that of the shaped step's complement, ~0.44 m over 10 s here
+    s = np.array([Step((1.0, 0, 0), 0.0).sample(tk).position_m[0] for tk in t])
+    expected = math.sqrt(3.0) * np.sqrt(np.mean((1.0 - s) ** 2))
+    assert m["rms_position_error_raw_m"] == pytest.approx(expected, rel=1e-9)
+    assert m["rms_position_error_raw_m"] > 0.3
+    assert m["final_position_error_raw_m"] == pytest.approx(math.sqrt(3.0) * (1.0 - s[-1]), rel=1e-9)
+    assert compute_metrics(log)["rms_position_error_raw_m"] is None  # no raw target given: not invented
+
+
+def test_settling_lag_is_the_vehicles_delay_behind_its_reference():
+    # The reference filter itself reaches the 2 % band of a unit step at x = w t = 7.52 (w = 2: 3.76 s).
+    for lag in (0.0, 0.25):
+        log, _ = _shaped_step_log(12.0, lag_s=lag)
+        m = compute_metrics(log)
+        assert m["reference_settling_time_s"] == pytest.approx(3.758, abs=2 * DT)
+        assert m["settling_time_s"] == pytest.approx(3.758 + lag, abs=2 * DT)
+        assert m["settling_lag_s"] == pytest.approx(lag, abs=2 * DT)
+    assert compute_metrics(make_log(z_ref_m=1.0, z_m=1.0))["settling_lag_s"] is None  # nothing steps
+
+
+def test_esc_estimator_error_is_measured_against_the_size_of_delta():
+    t = _time(6.0)
+    cols = {}
+    for i in range(1, 5):
+        cols[f"delta_omega_{i}"] = 380.0 + 20.0 * np.sin(2 * np.pi * t)  # std 20/sqrt(2)
+        cols[f"xi_omega2_{i}"] = 5.0 * t  # the printed lambda_omega2 = 5 rad/s^3 ramp
+        cols[f"delta_i_{i}"] = np.where(np.arange(t.size) % 2, 10.0, -10.0)  # zero-mean, std 10
+        cols[f"xi_i2_{i}"] = np.zeros_like(t)
+    m = compute_metrics(make_log(6.0, **cols))
+    late = t >= 2.0
+    err = (5.0 * t - 380.0 - 20.0 * np.sin(2 * np.pi * t))[late]
+    assert m["esc_estimator_rms_error_omega_rad_s2"] == pytest.approx(float(np.sqrt(np.mean(err ** 2))), rel=1e-9)
+    assert m["esc_delta_omega_std_rad_s2"] == pytest.approx(20.0 / math.sqrt(2.0), rel=1e-3)
+    assert m["esc_estimator_rms_error_i_A_s"] == pytest.approx(10.0) and m["esc_delta_i_std_A_s"] == pytest.approx(10.0)
+    empty = compute_metrics(make_log(6.0))
+    assert empty["esc_estimator_rms_error_omega_rad_s2"] is None and empty["esc_delta_i_std_A_s"] is None

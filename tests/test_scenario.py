@@ -81,7 +81,8 @@ def test_paper_simulink_is_section_5_2() -> None:
     e = g.estimators
     assert [(c.lambda1, c.lambda2) for c in (e.x, e.y, e.z, e.phi, e.theta, e.psi)] == [
         (9, 2), (9, 2), (15, 2), (10, 1), (10, 1), (5, 1)]
-    assert {x.metric: x for x in s.expect}["final_position_error_m"].max == 0.01
+    # within ~3x of what the robust controller achieves (0.05 mm), so that a regression fails
+    assert {x.metric: x for x in s.expect}["final_position_error_m"].max == 0.00015
 
 
 def test_ci_smoke_extends_the_paper_run_shorter_and_looser() -> None:
@@ -91,7 +92,7 @@ def test_ci_smoke_extends_the_paper_run_shorter_and_looser() -> None:
     assert (smoke.variations, smoke.wind, smoke.controller, smoke.motor_loop) == (
         paper.variations, paper.wind, paper.controller, paper.motor_loop)
     limit = {e.metric: e.max for e in smoke.expect}["final_position_error_m"]
-    assert limit > 0.01
+    assert limit > {e.metric: e.max for e in paper.expect}["final_position_error_m"]
 
 
 def test_paper_px4_is_section_5_2_flown_by_the_robust_controller_through_px4() -> None:
