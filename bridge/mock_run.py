@@ -64,6 +64,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from .faults import LinkFaultConfig
 from .logging import LogWriter, read_log, standard_columns
 from .px4_sitl import Px4LaunchError, die_with_parent
 from .runner import Progress, RunResult, _write_report, default_out_dir, summarize
@@ -113,6 +114,7 @@ def _count_rows(path: Path) -> int:
 
 
 PX4_STEP_US = 4000  # PX4 SITL's HIL step (250 Hz)
+LANDING_WAIT_S = 60.0  # wall-clock bound on the autopilot's failsafe landing after the companion has gone
 
 
 def run_mock(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, *,
@@ -132,20 +134,43 @@ def run_mock(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, 
         raise ValueError(f"control rate {rate:g} Hz: its period must be a whole number of microseconds and "
                          f"of physics periods ({phys_us} us)")
     hil_port, mav_port = _free_port(socket.SOCK_STREAM), _free_port(socket.SOCK_DGRAM)
+    speed, autopilot_args = "0", ["--wait-companion", f"{wait_companion_s:g}", "--mavlink-port", "0"]
+    if not lockstep_survives(scenario.faults.offboard_link):
+        # A lossy or slow offboard link and the lockstep handshake do not mix: every lost datagram would
+        # hold the step for the autopilot's 100 ms bound (100 s of wall time for ci_smoke at 10 % loss)
+        # and a delay would never be seen by the vehicle. So the companion runs free, as against PX4,
+        # and the simulator at real time at most (PX4 SITL's speed), so that the latency the companion
+        # adds in vehicle time is its real one. The run is no longer byte-deterministic; its faults
+        # are (seeded, on the vehicle clock: bridge.faults).
+        speed = "1"
+        autopilot_args.append("--no-companion-lockstep")
     return _run_chain(scenario, out_dir, "mock", f"tcp://127.0.0.1:{hil_port}", f"udp://127.0.0.1:{mav_port}",
                       with_autopilot=True,
-                      sim_args=["--speed", "0", "--exit-on-disconnect", "--step-us", str(step_us),
+                      sim_args=["--speed", speed, "--exit-on-disconnect", "--step-us", str(step_us),
                                 "--wind-clock", "takeoff"],
-                      autopilot_args=["--wait-companion", f"{wait_companion_s:g}", "--mavlink-port", "0"],
+                      autopilot_args=autopilot_args,
                       airframe="quad_x", interface=interface, progress=progress, write_report=write_report,
                       wall_timeout_s=wall_timeout_s, control_rate_hz=rate, step_us=step_us)
+
+
+def lockstep_survives(faults: LinkFaultConfig | None) -> bool:
+    """Whether the mock's lockstep handshake with the companion survives these offboard-link faults.
+
+    An outage costs one bounded wait (100 ms of wall time) when it starts, after which the autopilot
+    runs on until the companion answers again; duplicates are harmless. Loss, corruption (a lost
+    datagram for the receiver), delay, jitter and reordering would cost that wait on every unit hit.
+    """
+    if faults is None or not faults.active:
+        return True
+    return not any((faults.loss_fraction, faults.corrupt_fraction, faults.delay_ms, faults.jitter_ms,
+                    faults.reorder_fraction))
 
 
 def run_px4(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, *,
             progress: bool | None = None, write_report: bool = True, wall_timeout_s: float | None = None,
             control_rate_hz: float = 1e6 / PX4_STEP_US, interface: str = "rates", free_run: bool = False,
             launcher: str | os.PathLike[str] | None = None, version: str = "v1.13", instance: int | None = None,
-            mixer: str = "quad_x", speed: float = 1.0) -> RunResult:
+            mixer: str = "quad_x", speed: float = 0.0) -> RunResult:
     """Simulator + companion against PX4 SITL: started here from ``launcher``, or already running.
 
     With a ``launcher`` (``bridge.px4_sitl``) PX4 runs in ``out/px4`` on
@@ -161,10 +186,11 @@ def run_px4(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, *
     is PX4's 4000 us; the wind starts at the first armed motor command.
 
     ``speed``: simulated time per wall time in lockstep (0: as fast as PX4
-    answers). PX4's lockstep does not wait for the companion, so the
-    companion's latency counts in vehicle time multiplied by the speed: at
-    ~2x under load the v1.15 run was seen to oscillate (64 deg of tilt), at
-    1x it flies as on hardware (docs/px4.md).
+    and the companion go). PX4's lockstep does not wait for the companion:
+    ungated, at ~2x under load, the v1.15 run was seen to oscillate (64 deg
+    of tilt). So the simulator also waits for the companion's answers (its
+    companion gate, ``sim --companion-gate``), which bounds the companion's
+    lag to 12 ms of vehicle time whatever the speed (docs/px4.md).
     """
     from .px4_sitl import Px4Process
 
@@ -181,12 +207,18 @@ def run_px4(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, *
     sim_args = ["--speed", "1", "--free-run"] if free_run else ["--speed", f"{speed:g}"]
     sim_args += ["--step-us", str(PX4_STEP_US), "--wind-clock", "takeoff",
                  "--odometry-as", "vision" if vision else "mocap"]
+    offboard_args: list[str] = []
+    if not free_run:
+        # lockstep through the companion too (bridge.mavlink.sim_server.CompanionGate): PX4 does not wait
+        gate_port = _free_port(socket.SOCK_DGRAM)
+        sim_args += ["--companion-gate", str(gate_port)]
+        offboard_args += ["--gate", f"udp://127.0.0.1:{gate_port}"]
     return _run_chain(scenario, out, "px4", f"tcp://127.0.0.1:{ports.hil_tcp}",
                       f"udp://127.0.0.1:{ports.offboard_udp}",
                       with_autopilot=False, sim_args=sim_args, autopilot_args=[], airframe=mixer,
                       interface=interface, progress=progress, write_report=write_report,
                       wall_timeout_s=wall_timeout_s, control_rate_hz=control_rate_hz, step_us=PX4_STEP_US,
-                      px4=px4, extra={"px4": {"version": version, "lockstep": not free_run,
+                      px4=px4, offboard_args=offboard_args, extra={"px4": {"version": version, "lockstep": not free_run,
                                               "instance": ports.instance, "started_by_quadlink": px4 is not None,
                                               "sim_speed": 1.0 if free_run else speed,
                                               "state_source": scenario.controller.state_source}})
@@ -195,15 +227,29 @@ def run_px4(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, *
 def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, with_autopilot: bool,
                sim_args: list[str], autopilot_args: list[str], airframe: str, interface: str,
                progress: bool | None, write_report: bool, wall_timeout_s: float | None, control_rate_hz: float,
-               step_us: int, px4: Any = None, extra: dict[str, Any] | None = None) -> RunResult:
+               step_us: int, px4: Any = None, extra: dict[str, Any] | None = None,
+               landing_wait_s: float = LANDING_WAIT_S, offboard_args: list[str] | None = None) -> RunResult:
     out = Path(out_dir) if out_dir is not None else default_out_dir(scenario, f"{scenario.controller.name}-{mode}")
     out.mkdir(parents=True, exist_ok=True)
     resolved = out / "scenario.yaml"
     resolved.write_text(yaml.safe_dump(scenario_to_dict(scenario), sort_keys=False))
     # Generous bound: take-off preparation + flight + landing, at a pessimistic 0.3x real time.
     bound = wall_timeout_s if wall_timeout_s is not None else 60.0 + (scenario.duration_s + 30.0) / 0.3
+    # A faulty link gets a proxy (``quadlink proxy``) on the port the connecting end knows; the listening
+    # end (the simulator on the HIL link, the companion on the offboard link) moves to a free port.
+    faulty = scenario.faults.links()
+    sim_hil, comp_mav = hil, mav
+    proxies: dict[str, tuple[str, str]] = {}
+    if "hil_link" in faulty:
+        sim_hil = f"tcp://127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
+        proxies["hil_link"] = (hil, sim_hil)
+    if "offboard_link" in faulty:
+        comp_mav = f"udp://127.0.0.1:{_free_port(socket.SOCK_DGRAM)}"
+        proxies["offboard_link"] = (mav, comp_mav)
     procs: dict[str, subprocess.Popen] = {}
     status, error = "completed", ""
+    died: dict[str, Any] | None = None  # the first program that exited by itself, too early
+    landing_wait: dict[str, Any] | None = None
     bar = Progress(scenario.duration_s, f"{scenario.name}/{scenario.controller.name} ({mode})", progress)
     wall0 = time.perf_counter()
     codes: dict[str, int | None] = {}
@@ -213,12 +259,41 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
     def _on_signal(signum: int, _frame: Any) -> None:
         raise _Stopped(signal.Signals(signum).name)
 
+    def _early(exited: list[tuple[str, int | None]]) -> None:
+        """Programs found gone by themselves: the first cause is the one killed by a signal, else the one
+        that failed, else the first (a simulator leaves with code 0 when its autopilot has gone)."""
+        nonlocal died, status, error
+        if died is not None or not exited:
+            return
+        rank = {"px4": 0, "autopilot": 0, "offboard": 1, "sim": 2}
+        exited = sorted(exited, key=lambda e: (0 if (e[1] or 0) < 0 else 1 if e[1] else 2, rank.get(e[0], 3)))
+        name, code = exited[0]
+        died = _death_record(name, code, out, time.perf_counter() - wall0)
+        died["also_exited"] = [{"process": n, "exit_code": c} for n, c in exited[1:]]
+        status, error = "failed", (f"{'PX4' if name == 'px4' else 'quadlink ' + name} {died['how']} at vehicle "
+                                   f"time {_fmt_s(died['vehicle_time_s'])}; see "
+                                   f"{'px4.out' if name == 'px4' else name + '.stderr.txt'}")
+
+    def _gone() -> list[tuple[str, int | None]]:
+        found = [(k, p.returncode) for k, p in procs.items() if k != "offboard" and p.poll() is not None]
+        if px4 is not None and not px4.alive:
+            found.append(("px4", px4.proc.returncode))
+        return found
+
+    def _others_alive() -> bool:
+        return (all(p.poll() is None for k, p in procs.items() if k != "offboard")
+                and (px4 is None or px4.alive))
+
     old_handlers: dict[int, Any] = {}
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGTERM, signal.SIGHUP):  # SIGINT arrives as KeyboardInterrupt
             old_handlers[sig] = signal.signal(sig, _on_signal)
     try:  # every process started is stopped in the finally, whatever fails
-        procs["sim"] = _start("sim", ["sim", str(resolved), "--hil", hil, *sim_args,
+        for link, (listen, forward) in proxies.items():
+            procs[f"proxy_{link}"] = _start(f"proxy_{link}", [
+                "proxy", str(resolved), "--link", link, "--listen", listen, "--forward", forward,
+                "--stats", str(out / f"proxy_{link}_stats.json")], out)
+        procs["sim"] = _start("sim", ["sim", str(resolved), "--hil", sim_hil, *sim_args,
                                       "--log", str(out / "sim_truth.csv"), "--stats", str(out / "sim_stats.json")], out)
         if with_autopilot:
             procs["autopilot"] = _start("autopilot", ["autopilot", "--hil", hil, "--mavlink", mav, "--scenario",
@@ -226,10 +301,10 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
                                                       "--seed", str(scenario.seed), "--quiet",
                                                       "--stats", str(out / "autopilot_stats.json"),
                                                       *autopilot_args], out)
-        procs["offboard"] = _start("offboard", ["offboard", str(resolved), "--connect", mav, "--airframe", airframe,
-                                                "--interface", interface, "--rate", f"{control_rate_hz:g}",
+        procs["offboard"] = _start("offboard", ["offboard", str(resolved), "--connect", comp_mav, "--airframe",
+                                                airframe, "--interface", interface, "--rate", f"{control_rate_hz:g}",
                                                 "--log", str(out / "offboard.csv"), "--stats",
-                                                str(out / "offboard_stats.json"), "--timeout", f"{bound:g}"], out)
+                                                str(out / "offboard_stats.json"), "--timeout", f"{bound:g}", *(offboard_args or [])], out)
         if px4 is not None:
             px4.start()
         off = procs["offboard"]
@@ -237,18 +312,24 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
             if time.perf_counter() - wall0 > bound + 10:
                 status, error = "failed", f"the companion did not finish within {bound:.0f} s of wall time"
                 break
-            for name in [k for k in procs if k != "offboard"]:
-                if procs[name].poll() is not None:
-                    status, error = ("failed", f"quadlink {name} exited early (code {procs[name].returncode}); "
-                                               f"see {name}.stderr.txt")
-            if px4 is not None and not px4.alive:
-                status, error = "failed", f"PX4 exited early (code {px4.proc.returncode}); see px4.out"
+            _early(_gone())
             if status == "failed":
                 break
             bar.update(_count_rows(out / "offboard.csv") / control_rate_hz)
             time.sleep(0.1)
         if status == "completed" and off.returncode not in (0, None):
-            status, error = "failed", f"quadlink offboard exited with code {off.returncode}; see offboard.stderr.txt"
+            if off.returncode < 0:  # killed by a signal: it died, it did not give up
+                _early([("offboard", off.returncode)])
+            else:
+                status, error = ("failed", f"quadlink offboard exited with code {off.returncode}"
+                                 f"{_companion_says(out)}; see offboard.stderr.txt")
+        if (off.poll() is not None and off.returncode != 0 and status != "interrupted" and landing_wait_s > 0
+                and _others_alive()):
+            # The companion is gone (it gave up, or died) while the vehicle may still be in the air: the
+            # autopilot's failsafe has it (COM_OF_LOSS_T, then COM_OBL_ACT), as on a real vehicle. The run
+            # ends when the vehicle is down and disarmed, so its record says how the flight ended.
+            landing_wait = _wait_until_safe(out, landing_wait_s, _others_alive)
+            _early(_gone())
     except KeyboardInterrupt:
         status, error = "interrupted", "interrupted by the user (Ctrl-C)"
     except Px4LaunchError as e:
@@ -260,7 +341,8 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
             signal.signal(sig, h)
         # the companion first (it is done or stuck), then the autopilot; the simulator (--exit-on-disconnect)
         # leaves when the autopilot does, writing its log and statistics: it gets a moment for that. PX4
-        # goes before the simulator: a lockstep PX4 whose simulator is gone ignores SIGTERM
+        # goes before the simulator: a lockstep PX4 whose simulator is gone ignores SIGTERM. The proxies go
+        # last, so that their statistics hold everything they carried.
         for name in ("offboard", "autopilot"):
             if name in procs:
                 codes[name] = _stop(procs[name])
@@ -269,18 +351,168 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
             px4.collect()
         if "sim" in procs:
             codes["sim"] = _stop(procs["sim"], grace_s=5.0 if with_autopilot else 0.0)
+        for name in [k for k in procs if k.startswith("proxy_")]:
+            codes[name] = _stop(procs[name])
         bar.close()
     wall_s = time.perf_counter() - wall0
     crashed = _join_logs(scenario, out, control_rate_hz)
     if status == "completed" and crashed:
         status = "crashed"
+    faults = _fault_stats(out, scenario, proxies)
+    flight = _flight_outcome(out, crashed, faults, landing_wait)
+    more: dict[str, Any] = {"flight_end": flight["end"], "flight": flight, "early_exit": died}
+    if faults:
+        more["faults"] = faults
     summary = summarize(scenario, out, status, error, wall_s, _flight_s(out), "" if not crashed else "see sim_truth.csv",
                         extra={"mode": mode, "interface": interface, "control_rate_hz": control_rate_hz,
                                "step_us": step_us, "process_exit_codes": codes,
-                               "mavlink": _link_stats(out, step_us), **(extra or {})})
+                               "mavlink": _link_stats(out, step_us), **more, **(extra or {})})
     if write_report:
         _write_report(out, summary)
     return RunResult(out, summary, summary["exit_code"])
+
+
+
+def _fmt_s(t: float | None) -> str:
+    return "unknown" if t is None else f"{t:.3f} s"
+
+
+def truth_tail(out: Path) -> dict[str, float] | None:
+    """The simulator's newest ground-truth row (``sim_truth.csv``, streamed every HIL step), or None.
+
+    Read from the file's end, so it costs the same however long the run: the
+    vehicle time of an event seen from outside (a program that died) and the
+    vehicle's state (landed, crashed, motor voltages) while the run goes on.
+    """
+    path = out / "sim_truth.csv"
+    try:
+        with open(path, "rb") as f:
+            header = f.readline().decode("ascii", "replace").strip().split(",")
+            f.seek(0, os.SEEK_END)
+            size = f.tell()
+            f.seek(max(0, size - 16384))
+            tail = f.read().decode("ascii", "replace")
+    except OSError:
+        return None
+    for line in reversed(tail.split("\n")[1:]):  # the first piece: the header, or a cut-off row
+        vals = line.strip().split(",")
+        if len(vals) != len(header):
+            continue  # the row being written, or the header
+        try:
+            return {k: float(v) for k, v in zip(header, vals)}
+        except ValueError:
+            continue
+    return None
+
+
+def _vehicle_safe(row: dict[str, float] | None) -> bool:
+    """On the ground with every motor unpowered (disarmed), or crashed: nothing more will happen."""
+    if row is None:
+        return False
+    if row.get("crashed", 0.0) > 0:
+        return True
+    volts = [v for k, v in row.items() if k.startswith("voltage_") and k.endswith("_V")]
+    return row.get("landed", 0.0) > 0 and all(v == 0.0 for v in volts)
+
+
+def _wait_until_safe(out: Path, wait_s: float, alive: Any) -> dict[str, Any]:
+    """Wait (at most ``wait_s`` of wall time) for the vehicle to be down and disarmed; what was seen."""
+    t0 = time.perf_counter()
+    row = truth_tail(out)
+    start = None if row is None else row["time_usec"] * 1e-6
+    while not _vehicle_safe(row) and time.perf_counter() - t0 < wait_s and alive():
+        time.sleep(0.1)
+        row = truth_tail(out)
+    return {"vehicle_time_start_s": start, "vehicle_time_end_s": None if row is None else row["time_usec"] * 1e-6,
+            "wall_s": time.perf_counter() - t0, "safe": _vehicle_safe(row)}
+
+
+def _death_record(name: str, code: int | None, out: Path, wall_s: float) -> dict[str, Any]:
+    """Who died, how (exit code or signal) and when (the simulator's vehicle time, wall time since the start)."""
+    row = truth_tail(out)
+    sig = None
+    if code is not None and code < 0:
+        try:
+            sig = signal.Signals(-code).name
+        except ValueError:
+            sig = f"signal {-code}"
+    how = f"was killed by {sig}" if sig else f"exited early (code {code})"
+    return {"process": name, "exit_code": code, "signal": sig, "how": how,
+            "vehicle_time_s": None if row is None else row["time_usec"] * 1e-6, "wall_s": wall_s}
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _companion_says(out: Path) -> str:
+    st = _read_json(out / "offboard_stats.json") or {}
+    return f" ({st['result']})" if st.get("result") else ""
+
+
+def _fault_stats(out: Path, scenario: Scenario, proxies: dict[str, tuple[str, str]]) -> dict[str, Any]:
+    """``summary["faults"]``: per faulty link, what was configured and what the proxy did (its counters)."""
+    res: dict[str, Any] = {}
+    fc = scenario.faults
+    for link, cfg in fc.links().items():
+        if link not in proxies:
+            res[link] = {"config": cfg.as_dict(), "applied": False,
+                         "note": "no such link in this run (nothing uses a ground-station link here)"}
+            continue
+        st = _read_json(out / f"proxy_{link}_stats.json")
+        if st is None:
+            res[link] = {"config": cfg.as_dict(), "applied": False, "note": "the proxy left no statistics"}
+            continue
+        dirs = st.get("directions") or {}
+        total = {k: sum(int(d.get(k, 0)) for d in dirs.values())
+                 for k in ("received", "sent", "dropped", "outage_dropped", "outage_held", "duplicated",
+                           "reordered", "corrupted", "delayed", "protected")}
+        res[link] = {"config": st.get("config", cfg.as_dict()), "applied": True,
+                     "seed": st.get("seed"), "transport": st.get("transport"),
+                     "listen": st.get("listen"), "forward": st.get("forward"), "totals": total,
+                     "directions": dirs, "outage": st.get("outage"), "events": st.get("events", [])}
+    return res
+
+
+def _flight_outcome(out: Path, crashed: bool, faults: dict[str, Any],
+                    landing_wait: dict[str, Any] | None) -> dict[str, Any]:
+    """How the flight ended, from every end's record.
+
+    ``end``: "completed" (the companion flew the reference and landed, no
+    failsafe), "landed_by_failsafe" (down and disarmed after a failsafe of
+    the autopilot, whatever the companion believes),
+    "landed" (down and disarmed otherwise), "crashed", "in_air" (the run
+    stopped with the vehicle flying, e.g. a program died), "landed_armed"
+    (on the ground, motors still powered), "on_ground" (it never took off),
+    or "unknown" (no ground truth). ``failsafes``: the mock autopilot's own
+    count; against PX4, the failsafes seen on a faulty link's heartbeats.
+    """
+    comp = _read_json(out / "offboard_stats.json") or {}
+    ap = _read_json(out / "autopilot_stats.json") or {}
+    ap_st = ((ap.get("links") or {}).get("autopilot") or {})
+    events = [e for f in faults.values() for e in (f.get("events") or [])]
+    failsafe_events = [e for e in events if e.get("event") == "failsafe"
+                       or (e.get("event") == "statustext" and "failsafe" in str(e.get("text", "")).lower())]
+    failsafes = int(ap_st.get("failsafes", 0)) if ap_st else len(failsafe_events)
+    row = truth_tail(out)
+    took_off = (_read_json(out / "sim_stats.json") or {}).get("hil", {}).get("first_thrust_us") is not None
+    if crashed:
+        end = "crashed"
+    elif row is None:
+        end = "unknown"
+    elif comp.get("phase") == "done" and comp.get("result") == "completed" and not failsafes:
+        end = "completed"
+    elif _vehicle_safe(row):
+        end = ("landed_by_failsafe" if failsafes else "landed") if took_off else "on_ground"
+    else:
+        end = "in_air" if row.get("landed", 0.0) == 0 else ("on_ground" if not took_off else "landed_armed")
+    return {"end": end, "failsafes": failsafes, "failsafe_events": failsafe_events,
+            "companion_phase": comp.get("phase"), "companion_result": comp.get("result"),
+            "final_vehicle_time_s": None if row is None else row["time_usec"] * 1e-6,
+            "landing_wait": landing_wait, "vehicle_events": events}
 
 
 def _flight_s(out: Path) -> float:
@@ -411,6 +643,7 @@ def _join_logs(scenario: Scenario, out: Path, control_rate_hz: float) -> bool:
         vel6 = np.column_stack([truth[c] for c in ("vx_m_s", "vy_m_s", "vz_m_s", "p_rad_s", "q_rad_s", "r_rad_s")])
         row = np.full(len(cols), np.nan)
         from_truth = [(idx[c], c) for c in std + motor_cols if c in truth and c != "time_usec"]
+        wind_cols = [(i, c) for i, c in from_truth if c.startswith("wind_")]
         for pos, k in enumerate(flying):
             j = int(js[pos])
             if j < 0:
@@ -419,6 +652,10 @@ def _join_logs(scenario: Scenario, out: Path, control_rate_hz: float) -> bool:
             row[0] = comp["t_s"][k]
             for i, c in from_truth:
                 row[i] = truth[c][j]
+            if pos == 0 and pos + 1 < len(flying):
+                # the first row carries the wind of the first step, as an in-process log's does
+                for i, c in wind_cols:
+                    row[i] = truth[c][min(j + 1, len(t_truth) - 1)]
             for a in ("x", "y", "z"):
                 row[idx[f"{a}_ref_m"]] = comp[f"{a}_ref_m"][k]
                 row[idx[f"e{a}_m"]] = row[idx[f"{a}_m"]] - comp[f"{a}_ref_m"][k]

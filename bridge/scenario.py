@@ -53,6 +53,7 @@ from typing import Any, Literal, TypeVar
 
 import yaml
 
+from bridge.faults import FaultsConfig
 from controllers.gains import OuterLoopGains, check_hurwitz
 from controllers.motor_loop import MotorLoopGains
 from controllers.px4_pid import Px4Gains
@@ -568,6 +569,7 @@ class Scenario:
     initial: InitialState = field(default_factory=InitialState)
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
+    faults: FaultsConfig = field(default_factory=FaultsConfig)  # MAVLink runs: per-link faults (bridge.faults)
     expect: tuple[Expectation, ...] = ()
     source_path: str = field(default="", metadata={"yaml": False})  # the file it was loaded from
 
