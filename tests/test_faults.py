@@ -458,8 +458,8 @@ def test_target_3_a_two_second_outage_gives_the_failsafe_then_a_landing_and_the_
     t_fs = min(e["vehicle_time_s"] for e in fl["failsafe_events"])
     assert 3.4 <= t_fs <= 4.0
     assert any(e.get("mode") == "LAND" for e in fl["vehicle_events"])
-    # never flown on after it: the companion handed over or gave up, it did not complete the reference
-    assert fl["companion_phase"] in ("done", "aborted", "handed_over")
+    # never flown on after it: the companion handed the vehicle over, and the run ends with the landing
+    assert fl["companion_phase"] == "done" and s["status"] == "completed", (fl["companion_phase"], s["status"])
     report = (r.out_dir / "report.md").read_text()
     assert "## Faults" in report and "outage_dropped" in report and "landed_by_failsafe" in report
 

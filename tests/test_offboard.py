@@ -290,16 +290,36 @@ def test_the_controller_runs_at_its_rate_and_odometry_between_ticks_repeats_the_
     assert len(f.of("SET_ACTUATOR_CONTROL_TARGET", start)) == 10
 
 
-def test_leaving_offboard_stops_the_stream_and_is_reported():
+def test_leaving_offboard_armed_hands_the_vehicle_to_the_autopilot_and_is_reported():
     f = FakePx4()
     f.flying()
-    f.mode = (4, 3)  # someone switched to HOLD
+    f.mode = (4, 3)  # the autopilot's failsafe (or someone) switched to HOLD
     f.feed(m.MAVLink_statustext_message(2, b"Failsafe activated", 0, 0))
-    f.heartbeat()
-    assert f.comp.phase == "aborted" and "left OFFBOARD" in f.comp.result and "Failsafe" in f.comp.result
     start = len(f.log)
+    f.heartbeat()
+    assert f.comp.phase == "handed_over"
+    assert any("left OFFBOARD" in t and "Failsafe" in t for _, t in f.comp.reports)
     f.odometry(20)
-    assert f.of("SET_ACTUATOR_CONTROL_TARGET", start) == []
+    assert f.of("SET_ACTUATOR_CONTROL_TARGET", start) == []  # it stops streaming, it does not fight
+    assert [c.command for c in f.commands(start)] == [m.MAV_CMD_NAV_LAND]
+    f.armed = False
+    f.heartbeat()
+    assert f.comp.phase == "done"
+
+
+def test_a_lost_land_command_keeps_the_vehicle_flown_until_the_autopilot_takes_it():
+    f = FakePx4(duration_s=0.1)
+    f.flying()
+    f.odometry(30)  # the reference ends: NAV_LAND goes out ... and is lost (no ACK, still OFFBOARD)
+    assert f.comp.phase == "landing" and [c for c in f.commands() if c.command == m.MAV_CMD_NAV_LAND]
+    start = len(f.log)
+    f.odometry(10)
+    sps = f.of("SET_ACTUATOR_CONTROL_TARGET", start)
+    assert len(sps) == 10 and all(max(abs(v) for v in s.controls[:4]) > 0 for s in sps)  # never zero thrust
+    f.ack_all()  # LAND taken
+    start = len(f.log)
+    f.odometry(5)
+    assert all(list(s.controls) == [0.0] * 8 for s in f.of("SET_ACTUATOR_CONTROL_TARGET", start))
 
 
 def test_link_loss_stops_the_stream_and_a_returning_autopilot_gets_its_streams_requested_again():

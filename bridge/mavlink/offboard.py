@@ -302,6 +302,7 @@ class OffboardCompanion:
         self._arm_tries = 0
         self._mode_tries = 0
         self._land_started = False
+        self._land_accepted = False
         self._land_z0 = 0.0
         self._land_xy = np.zeros(2)
         self._land_t0 = 0
@@ -528,7 +529,11 @@ class OffboardCompanion:
             if not self._ap_armed or main != _PX4_MAIN_OFFBOARD:
                 why = "disarmed" if not self._ap_armed else f"mode {main}/{self.autopilot_mode[1]}"
                 last = f" ({self.autopilot_text[-1]})" if self.autopilot_text else ""
-                self._abort(now_us, f"autopilot left OFFBOARD: {why}{last}", disarm=False)
+                if self._ap_armed:
+                    # the autopilot took the vehicle (its failsafe, or a pilot): it is the autopilot's now
+                    self._hand_over(now_us, f"autopilot left OFFBOARD: {why}{last}")
+                else:
+                    self._abort(now_us, f"autopilot left OFFBOARD: {why}{last}", disarm=False)
 
     def _link_lost(self, now_us: int) -> None:
         self.statistics.link_losses += 1
@@ -647,13 +652,7 @@ class OffboardCompanion:
         """
         st = self.statistics
         if self._ap_armed and st.flights > 0:
-            self._commands.clear()
-            self.phase = "handed_over"
-            self._report(now_us, "autopilot heard again with the vehicle armed: not restarting; it is the "
-                                 "autopilot's (failsafe) and is asked to land")
-            self._command(now_us, m.MAV_CMD_NAV_LAND, (0.0, 0.0, 0.0, float("nan"), float("nan"), float("nan"),
-                                                       float("nan")), lambda r: None)
-            self._flush_commands()
+            self._hand_over(now_us, "autopilot heard again with the vehicle armed: not restarting")
             return
         st.restarts += 1
         self._commands.clear()
@@ -666,6 +665,15 @@ class OffboardCompanion:
         self._reset_flight()
         self._report(now_us, "requesting telemetry again; the sequence starts over")
         self._configure(now_us)
+
+    def _hand_over(self, now_us: int, why: str) -> None:
+        """The vehicle is the autopilot's (its failsafe): stop streaming, ask it to land, end when disarmed."""
+        self._commands.clear()
+        self.phase = "handed_over"
+        self._report(now_us, f"{why}; the vehicle is the autopilot's (failsafe) and is asked to land")
+        self._command(now_us, m.MAV_CMD_NAV_LAND, (0.0, 0.0, 0.0, float("nan"), float("nan"), float("nan"),
+                                                   float("nan")), lambda r: None)
+        self._flush_commands()
 
     def _request_arm(self, now_us: int) -> None:
         self._arm_tries += 1
@@ -822,7 +830,12 @@ class OffboardCompanion:
         self._land_xy = self._meas.position_m[:2].copy()
         self._report(now_us, f"reference finished after {self.config.duration_s:g} s: landing")
         if self.config.land == "autopilot":
+            self._land_accepted = False
+
             def done(result: int | None) -> None:
+                if result == m.MAV_RESULT_ACCEPTED:
+                    self._land_accepted = True
+                    return
                 if result != m.MAV_RESULT_ACCEPTED:
                     self._report(now_us, f"LAND refused (result {result}): landing ourselves")
                     self._land_self = True
@@ -858,7 +871,14 @@ class OffboardCompanion:
                 return
             self._step_controller(t, (t - self._t0_us) * 1e-6 if self._t0_us is not None else 0.0)
             return
-        # the autopilot lands: keep answering ODOMETRY (neutral; PX4 ignores setpoints outside OFFBOARD)
+        # the autopilot lands: keep answering ODOMETRY (neutral; PX4 ignores setpoints outside OFFBOARD) --
+        # but only once it has taken LAND (its ACK, or a heartbeat out of OFFBOARD). Until then the vehicle
+        # is still flown from here: a lost NAV_LAND must not leave zero-thrust setpoints in OFFBOARD.
+        if not (self._land_accepted or self.autopilot_mode[0] != _PX4_MAIN_OFFBOARD or not self._ap_armed):
+            t_ref = (t - self._t0_us) * 1e-6 if self._t0_us is not None else 0.0
+            self.reference.sample(t_ref, self._ref)
+            self._step_controller(t, t_ref)
+            return
         if self._ground_seen:
             self._request_disarm(now_us)  # PX4 disarms by itself after COM_DISARM_LAND; ask in case that is off
         self._send_neutral(t)
