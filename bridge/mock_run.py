@@ -134,7 +134,9 @@ def run_mock(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, 
         raise ValueError(f"control rate {rate:g} Hz: its period must be a whole number of microseconds and "
                          f"of physics periods ({phys_us} us)")
     hil_port, mav_port = _free_port(socket.SOCK_STREAM), _free_port(socket.SOCK_DGRAM)
-    speed, autopilot_args = "0", ["--wait-companion", f"{wait_companion_s:g}", "--mavlink-port", "0"]
+    # the companion takes the autopilot's system id (1): only it may change the vehicle's state
+    speed, autopilot_args = "0", ["--wait-companion", f"{wait_companion_s:g}", "--mavlink-port", "0",
+                                  "--trusted-sysid", "1"]
     if not lockstep_survives(scenario.faults.offboard_link):
         # A lossy or slow offboard link and the lockstep handshake do not mix: every lost datagram would
         # hold the step for the autopilot's 100 ms bound (100 s of wall time for ci_smoke at 10 % loss)

@@ -381,6 +381,8 @@ METRIC_NAMES: tuple[str, ...] = (
     "crashed", "completed", "real_time_factor", "peak_tilt_deg", "energy_J",
     "estimator_rms_error_x", "estimator_rms_error_y", "estimator_rms_error_z",
     "estimator_rms_error_phi", "estimator_rms_error_theta", "estimator_rms_error_psi",
+    # against the raw target (not the shaped reference) and the vehicle's lag behind the reference
+    "final_position_error_raw_m", "rms_position_error_raw_m", "reference_settling_time_s", "settling_lag_s",
 )
 BOOL_METRICS: tuple[str, ...] = ("crashed", "completed")  # checked with `equals: true|false`
 
