@@ -776,7 +776,7 @@ class OffboardCompanion:
         self.reference.sample(t_ref_s, self._ref)
         self._step_controller(t, t_ref_s)
 
-    def _step_controller(self, t: int, t_ref_s: float) -> None:
+    def _step_controller(self, t: int, t_ref_s: float, log: bool = True) -> None:
         """One controller step at vehicle time t (or, between control ticks, the last setpoint again)."""
         period = self.config.control_period_us
         if self._last_control_t is not None and t - self._last_control_t < period - period // 10:
@@ -798,7 +798,7 @@ class OffboardCompanion:
         else:
             sp = self._rates_setpoint(cmd)
         self._send_setpoint(t, sp)
-        if self.on_step is not None:
+        if log and self.on_step is not None:
             self.on_step(StepRecord(t_ref_s, t, self._meas, self._ref, cmd, sp))
 
     def _rates_setpoint(self, cmd: ActuatorCommand) -> tuple[float, float, float, float]:
@@ -877,7 +877,7 @@ class OffboardCompanion:
         if not (self._land_accepted or self.autopilot_mode[0] != _PX4_MAIN_OFFBOARD or not self._ap_armed):
             t_ref = (t - self._t0_us) * 1e-6 if self._t0_us is not None else 0.0
             self.reference.sample(t_ref, self._ref)
-            self._step_controller(t, t_ref)
+            self._step_controller(t, t_ref, log=False)  # the log spans the reference, 0 .. duration
             return
         if self._ground_seen:
             self._request_disarm(now_us)  # PX4 disarms by itself after COM_DISARM_LAND; ask in case that is off
