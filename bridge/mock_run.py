@@ -484,7 +484,8 @@ def _flight_outcome(out: Path, crashed: bool, faults: dict[str, Any],
     """How the flight ended, from every end's record.
 
     ``end``: "completed" (the companion flew the reference and landed, no
-    failsafe), "landed_by_failsafe" (down and disarmed after a failsafe of
+    failsafe), "completed_after_reengaging" (it did, after taking the vehicle
+    back from a failsafe's HOLD), "landed_by_failsafe" (down and disarmed after a failsafe of
     the autopilot, whatever the companion believes),
     "landed" (down and disarmed otherwise), "crashed", "in_air" (the run
     stopped with the vehicle flying, e.g. a program died), "landed_armed"
@@ -507,6 +508,9 @@ def _flight_outcome(out: Path, crashed: bool, faults: dict[str, Any],
         end = "unknown"
     elif comp.get("phase") == "done" and comp.get("result") == "completed" and not failsafes:
         end = "completed"
+    elif (comp.get("phase") == "done" and comp.get("result") == "completed"
+          and int((comp.get("statistics") or {}).get("reengaged", 0)) > 0):
+        end = "completed_after_reengaging"  # a failsafe took the vehicle, the companion took it back
     elif _vehicle_safe(row):
         end = ("landed_by_failsafe" if failsafes else "landed") if took_off else "on_ground"
     else:

@@ -456,6 +456,10 @@ class ControllerConfig:
     px4: Px4Gains = field(default_factory=Px4Gains)
     wind_measured: bool = True
     state_source: Literal["truth", "ekf2", "ekf2_vision"] = "truth"
+    # Through MAVLink: after the autopilot's failsafe has taken the vehicle in flight (a lost link),
+    # the companion takes it back once the autopilot holds and the link is back; otherwise (default)
+    # it leaves the vehicle to the failsafe, which lands it.
+    reengage_after_link_loss: bool = False
 
 
 # The ESC mode each frame controller's output is meant for: the paper's

@@ -394,7 +394,8 @@ def runs(tmp_path_factory):
     base = tmp_path_factory.mktemp("faults")
     out: dict[str, object] = {"base": base}
     jobs = {name: load_scenario(SCEN / f"faults_{name}.yaml") for name in ("offboard_loss", "offboard_bursts",
-                                                                          "offboard_outage")}
+                                                                          "offboard_outage",
+                                                                          "offboard_outage_reengage")}
     kill = load_scenario(SCEN / "faults_process_kill.yaml")
     t0 = time.monotonic()
     with ThreadPoolExecutor(9) as pool:  # six runs and three killers
@@ -442,6 +443,14 @@ def test_target_2_thirty_percent_burst_loss_completes_or_lands_never_crashes(run
     assert not s["crashed"], f"crashed: {s.get('crash_reason')}"
     assert s["flight_end"] in ("completed", "landed_by_failsafe", "landed"), s["flight_end"]
     assert 0.25 < t["dropped"] / t["received"] < 0.35
+
+
+def test_target_3b_allowed_to_re_engage_the_companion_takes_the_vehicle_back_from_hold_and_finishes(runs):
+    s = runs["offboard_outage_reengage"].summary
+    fl = s["flight"]
+    assert fl["failsafes"] >= 1 and not s["crashed"]
+    assert s["flight_end"] == "completed_after_reengaging", s["flight_end"]
+    assert s["final_position_error_m"] < 0.05 and s["exit_code"] == 0
 
 
 def test_target_3_a_two_second_outage_gives_the_failsafe_then_a_landing_and_the_summary_says_so(runs):

@@ -613,3 +613,39 @@ def test_any_autopilot_message_keeps_the_link_alive_not_heartbeats_alone():
         f.odometry(100)
         f.tick(1)
     assert f.comp.phase == "flying" and f.comp.statistics.link_losses == 0
+
+
+def test_with_reengage_allowed_it_takes_the_vehicle_back_from_hold_with_live_setpoints():
+    f = FakePx4(duration_s=10.0, reengage_after_link_loss=True)
+    f.flying()
+    f.odometry(50)
+    f.mode = (4, 3)  # the failsafe: HOLD, armed
+    f.heartbeat()
+    assert f.comp.phase == "reengage_wait"
+    start = len(f.log)
+    f.odometry(5)
+    sps = f.of("SET_ACTUATOR_CONTROL_TARGET", start)
+    assert len(sps) == 5 and all(max(abs(v) for v in s.controls[:4]) > 0 for s in sps)  # live, never zero thrust
+    f.heartbeat()  # still HOLD: ask for OFFBOARD again (the request rides on the next setpoint)
+    f.odometry(1)
+    mode = [c for c in f.commands(start) if c.command == m.MAV_CMD_DO_SET_MODE]
+    assert len(mode) == 1 and mode[0].param2 == 6.0
+    assert not [c for c in f.commands(start) if c.command == m.MAV_CMD_NAV_LAND]
+    f.mode = (6, 0)
+    f.ack_all()
+    assert f.comp.phase == "flying" and f.comp.statistics.reengaged == 1
+    n = len(f.ctrl.calls)
+    f.odometry(5)
+    assert len(f.ctrl.calls) == n + 5 and f.ctrl.calls[-1][0] > 0.2  # the reference flies on, not from 0
+
+
+def test_with_reengage_allowed_it_never_takes_the_vehicle_back_from_a_failsafe_landing():
+    f = FakePx4(duration_s=10.0, reengage_after_link_loss=True)
+    f.flying()
+    f.mode = (4, 3)
+    f.heartbeat()
+    start = len(f.log)
+    f.mode = (4, 6)  # the failsafe moved on to LAND
+    f.heartbeat()
+    assert f.comp.phase == "handed_over"
+    assert not [c for c in f.commands(start) if c.command == m.MAV_CMD_DO_SET_MODE]

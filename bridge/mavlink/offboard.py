@@ -122,6 +122,7 @@ __all__ = ["OffboardConfig", "OffboardCompanion", "OffboardStatistics", "StepRec
 
 _PX4_MAIN_OFFBOARD = 6
 _PX4_MAIN_AUTO = 4
+_PX4_SUB_LOITER = 3  # HOLD
 _PX4_SUB_LAND = 6
 _ATTITUDE_IGNORE = 128
 
@@ -160,6 +161,9 @@ class OffboardConfig:
     command_flush_us: int = 100_000  # a queued command waits at most this long for an ODOMETRY to ride on
     attempts: int = 3  # arm / mode requests refused this many times: abort
     restart_on_reconnect: bool = True
+    # After the autopilot's failsafe took the vehicle in flight (link loss, offboard loss): fly on once it
+    # holds (HOLD, armed) and the link is back, instead of handing it over to land. Never from LAND.
+    reengage_after_link_loss: bool = False
     max_flights: int = 2
     rotor_speed_max_age_s: float = 0.1  # older ESC_STATUS is not used
     rates_attitude_gain: tuple[float, float, float] = (6.5, 6.5, 2.8)  # PX4's MC_ROLL_P, MC_PITCH_P, MC_YAW_P
@@ -191,6 +195,8 @@ class OffboardStatistics:
     command_retries: int = 0
     command_failures: int = 0
     link_losses: int = 0
+    reengage_waits: int = 0  # the autopilot's failsafe took the vehicle, re-engaging was allowed
+    reengaged: int = 0
     restarts: int = 0
     flights: int = 0
     rtt_count: int = 0  # TIMESYNC round trips measured (host clock)
@@ -512,6 +518,17 @@ class OffboardCompanion:
         self._ap_custom_mode = int(msg.custom_mode)
         if self.phase == "landing" and not self._ap_armed:
             self._disarm_seen = True
+        if self.phase == "reengage_wait":
+            main, sub = self.autopilot_mode
+            if not self._ap_armed:
+                self.phase = "done"
+                self.result = "landed by the autopilot after a link loss"
+                self._report(now_us, "the autopilot landed and disarmed the vehicle")
+            elif (main, sub) == (_PX4_MAIN_AUTO, _PX4_SUB_LOITER) and not self._commands:
+                self._reengage(now_us)
+            elif (main, sub) == (_PX4_MAIN_AUTO, _PX4_SUB_LAND):
+                self._hand_over_to_land(now_us, "the autopilot is landing: not re-engaging")
+            return
         if self.phase == "handed_over" and not self._ap_armed:
             self.phase = "done"
             self.result = "landed by the autopilot after a link loss"
@@ -631,6 +648,12 @@ class OffboardCompanion:
             # manual control ("Resolve system health failures"), and every version arms in OFFBOARD
             self.phase = "offboard"
             self._request_offboard(now_us)
+        if self.phase == "reengage_wait":
+            if ok:  # live setpoints, never neutral zero thrust, for the moment OFFBOARD is back
+                t_ref = (t - self._t0_us) * 1e-6
+                self.reference.sample(t_ref, self._ref)
+                self._step_controller(t, t_ref)
+            return
         if self.phase == "flying":
             if ok:
                 self._control(msg, t, now_us)
@@ -667,13 +690,42 @@ class OffboardCompanion:
         self._configure(now_us)
 
     def _hand_over(self, now_us: int, why: str) -> None:
-        """The vehicle is the autopilot's (its failsafe): stop streaming, ask it to land, end when disarmed."""
+        """The vehicle is the autopilot's (its failsafe): stop streaming, ask it to land, end when disarmed.
+
+        With ``reengage_after_link_loss`` and the reference not finished, wait for the autopilot to hold
+        instead (``reengage_wait``) and take the vehicle back in OFFBOARD from there.
+        """
+        if self.config.reengage_after_link_loss and self._t0_us is not None and not self._land_started:
+            self._commands.clear()
+            self.phase = "reengage_wait"
+            self.statistics.reengage_waits += 1
+            self._report(now_us, f"{why}; waiting for the autopilot to hold, to re-engage")
+            return
         self._commands.clear()
+        self._hand_over_to_land(now_us, why)
+
+    def _hand_over_to_land(self, now_us: int, why: str) -> None:
         self.phase = "handed_over"
         self._report(now_us, f"{why}; the vehicle is the autopilot's (failsafe) and is asked to land")
         self._command(now_us, m.MAV_CMD_NAV_LAND, (0.0, 0.0, 0.0, float("nan"), float("nan"), float("nan"),
                                                    float("nan")), lambda r: None)
         self._flush_commands()
+
+    def _reengage(self, now_us: int) -> None:
+        """From the autopilot's HOLD, armed, link back: OFFBOARD again, flying the reference on."""
+
+        def done(result: int | None) -> None:
+            if self.phase != "reengage_wait":
+                return
+            if result == m.MAV_RESULT_ACCEPTED:
+                self.phase = "flying"
+                self.statistics.reengaged += 1
+                self._report(now_us, "re-engaged: OFFBOARD again, flying the reference on")
+            else:
+                self._report(now_us, f"re-engaging refused (result {result}): retrying at the next heartbeat")
+
+        base = float(m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | m.MAV_MODE_FLAG_SAFETY_ARMED)
+        self._command(now_us, m.MAV_CMD_DO_SET_MODE, (base, float(_PX4_MAIN_OFFBOARD), 0.0), done)
 
     def _request_arm(self, now_us: int) -> None:
         self._arm_tries += 1
@@ -1082,7 +1134,8 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
                          duration_s=scenario.duration_s,
                          initial_position_m=(0.0, 0.0, 0.0) if vision else tuple(scenario.initial.position_m),
                          home=None if vision else scenario.sensors.home,
-                         use_rotor_speeds=not args.no_rotor_speeds, land=args.land)
+                         use_rotor_speeds=not args.no_rotor_speeds, land=args.land,
+                         reengage_after_link_loss=c.reengage_after_link_loss)
     on_step, close = (None, lambda: None)
     if args.log:
         on_step, close = _open_log(args.log, controller)
