@@ -317,7 +317,8 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
             _early(_gone())
             if status == "failed":
                 break
-            bar.update(_count_rows(out / "offboard.csv") / control_rate_hz)
+            if bar.enabled:  # counting the log's rows costs; only for a bar someone sees
+                bar.update(_count_rows(out / "offboard.csv") / control_rate_hz)
             time.sleep(0.1)
         if status == "completed" and off.returncode not in (0, None):
             if off.returncode < 0:  # killed by a signal: it died, it did not give up

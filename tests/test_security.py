@@ -550,3 +550,57 @@ def test_quadlink_run_mock_passes_the_environment_key_to_the_children(tmp_path: 
     assert ap["signed_in"] > 100 and comp["signed_in"] > 100
     assert ap["unsigned_rejected"] == comp["unsigned_rejected"] == 0
     assert KEY.secret.hex() not in text  # not in any summary, statistics or program output
+
+
+def test_the_companion_answers_only_the_autopilot_it_found_not_a_stray_sender():
+    """serve_offboard learns the autopilot's address from its first heartbeat; a stray sender on loopback
+    afterwards is neither read nor answered (counted)."""
+    import socket
+    import threading
+
+    from bridge.mavlink.core import MavlinkConnection, mavlink2 as m
+    from bridge.mavlink.offboard import OffboardCompanion, OffboardConfig, serve_offboard
+    from controllers.outer_loop import make_outer_loop
+    from controllers.reference import make_reference
+    from bridge.scenario import load_scenario
+
+    sc = load_scenario("scenarios/ci_smoke.yaml")
+    core = OffboardCompanion(OffboardConfig(duration_s=1.0), make_outer_loop("robust", sc.vehicle, sc.controller.outer, 250.0),
+                             make_reference(sc.reference), sc.vehicle, 0)
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.bind(("127.0.0.1", 0))
+    port = probe.getsockname()[1]
+    probe.close()
+    stop = threading.Event()
+    th = threading.Thread(target=serve_offboard, args=(core, ("127.0.0.1", port)),
+                          kwargs={"stop": stop.is_set, "timeout_s": 10.0}, daemon=True)
+    th.start()
+    ap, stray = (socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(2))
+    for s_ in (ap, stray):
+        s_.bind(("127.0.0.1", 0))
+        s_.settimeout(0.3)
+    px4 = MavlinkConnection(1, 1)
+    try:
+        import time
+
+        time.sleep(0.3)  # the companion binds its port
+        ap.settimeout(2.0)
+        ap.sendto(px4.send(m.MAVLink_heartbeat_message(2, 12, 1, 0, 3, 3)), ("127.0.0.1", port))
+        assert ap.recv(4096)  # the autopilot is answered (its telemetry requests)
+        for _ in range(5):  # then a stray "autopilot" on another port
+            stray.sendto(MavlinkConnection(7, 1).send(m.MAVLink_heartbeat_message(2, 12, 1, 0, 3, 3)),
+                         ("127.0.0.1", port))
+            ap.sendto(px4.send(m.MAVLink_heartbeat_message(2, 12, 1, 0, 3, 3)), ("127.0.0.1", port))
+        time.sleep(0.2)
+        try:
+            stray.recv(4096)
+            answered_stray = True
+        except TimeoutError:
+            answered_stray = False
+        assert not answered_stray
+        assert core.target == (1, 1) and core.statistics.foreign_datagrams >= 1
+    finally:
+        stop.set()
+        th.join(5)
+        ap.close()
+        stray.close()

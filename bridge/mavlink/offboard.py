@@ -195,6 +195,7 @@ class OffboardStatistics:
     command_retries: int = 0
     command_failures: int = 0
     link_losses: int = 0
+    foreign_datagrams: int = 0  # from an address other than the autopilot's (dropped unread)
     reengage_waits: int = 0  # the autopilot's failsafe took the vehicle, re-engaging was allowed
     reengaged: int = 0
     restarts: int = 0
@@ -326,6 +327,11 @@ class OffboardCompanion:
     @property
     def done(self) -> bool:
         return self.phase in ("done", "aborted")
+
+    @property
+    def target(self) -> tuple[int, int] | None:
+        """(system, component) of the autopilot flown with; None until its first heartbeat."""
+        return self._target
 
     @property
     def last_odometry_us(self) -> int | None:
@@ -957,7 +963,8 @@ def serve_offboard(core: OffboardCompanion, listen: tuple[str, int], *, stop: Ca
                    gate: tuple[str, int] | None = None) -> str:
     """Run the companion on a UDP socket bound to ``listen`` (as MAVSDK's udpin://) until done/stop/timeout.
 
-    Returns the final phase. Replies go to the address of the last datagram received. ``gate``: after
+    Returns the final phase. The autopilot's address is learnt from the datagram that carried its first
+    heartbeat; datagrams from any other address are then dropped unread and counted. ``gate``: after
     each ODOMETRY answered, its vehicle time (8 bytes, little-endian µs) goes to this address, the
     simulator's companion gate (``quadlink sim --companion-gate``), which holds a lockstep PX4 until
     the companion has caught up: PX4's lockstep does not wait for a companion by itself.
@@ -993,8 +1000,15 @@ def serve_offboard(core: OffboardCompanion, listen: tuple[str, int], *, stop: Ca
                         break
                     except OSError:
                         break
-                    peer = addr
+                    if peer is not None and addr != peer:
+                        core.statistics.foreign_datagrams += 1  # not our autopilot: neither read nor answered
+                        continue
+                    had_target = core.target is not None
                     core.receive_data(data, now_us())
+                    if peer is None and core.target is not None and not had_target:
+                        peer = addr  # the address the autopilot's first heartbeat came from, from now on
+                    if peer is None:
+                        continue  # nothing is answered before an autopilot is found
                     out = core.data_to_send()
                     if out and peer is not None:
                         try:
