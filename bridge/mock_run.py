@@ -192,7 +192,7 @@ def run_px4(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, *
     ungated, at ~2x under load, the v1.15 run was seen to oscillate (64 deg
     of tilt). So the simulator also waits for the companion's answers (its
     companion gate, ``sim --companion-gate``), which bounds the companion's
-    lag to 12 ms of vehicle time whatever the speed (docs/px4.md).
+    lag to 24 ms of vehicle time whatever the speed (docs/px4.md).
     """
     from .px4_sitl import Px4Process
 

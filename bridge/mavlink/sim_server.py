@@ -155,11 +155,13 @@ class CompanionGate:
     The companion sends the vehicle time of each ODOMETRY it has answered (8 bytes, little-endian µs;
     ``serve_offboard(gate=...)``) to this UDP port. The simulator does not step more than ``lag_us``
     ahead of it, so PX4, whose clock is the simulator's, runs as fast as PX4 and the companion go and
-    the companion's latency stays bounded in vehicle time. Before the first stamp, and once none has
-    come for ``release_s`` of wall time (the companion finished, or died), it holds nothing.
+    the companion's latency stays bounded in vehicle time. The lag covers a few ODOMETRY periods: an
+    ODOMETRY lost on a faulty link is never answered, and the next one comes only if PX4 runs on.
+    Before the first stamp, and once none has come for ``release_s`` of wall time (the companion
+    finished or died, or its stamps are lost), it holds nothing.
     """
 
-    def __init__(self, port: int, lag_us: int = 12_000, release_s: float = 0.5, host: str = "127.0.0.1") -> None:
+    def __init__(self, port: int, lag_us: int = 24_000, release_s: float = 0.1, host: str = "127.0.0.1") -> None:
         import socket
 
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -349,9 +351,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="lockstep through a companion: UDP port (127.0.0.1) where the companion stamps the "
                         "ODOMETRY it answered (quadlink offboard --gate); the simulator stays within "
                         "--gate-lag-us of it")
-    p.add_argument("--gate-lag-us", type=int, default=12_000, metavar="US",
-                   help="how far the simulator may run ahead of the companion (default 12000: 1.5 ODOMETRY "
-                        "periods of PX4's 125 Hz)")
+    p.add_argument("--gate-lag-us", type=int, default=24_000, metavar="US",
+                   help="how far the simulator may run ahead of the companion (default 24000: 3 ODOMETRY "
+                        "periods of PX4's 125 Hz, so that two ODOMETRY lost in a row do not stall it)")
     p.add_argument("--odometry-as", choices=("mocap", "vision"), default="mocap",
                    help="ODOMETRY's estimator_type: mocap (PX4 v1.13's EKF2 ignores it; default) or vision "
                         "(fused by EKF2 when its vision parameters are set: QUADLINK_EKF2_VISION=1)")
