@@ -92,7 +92,7 @@ def test_each_readme_px4_command_flies_section_5_3_through_px4(k: int, tmp_path:
     else:
         assert fe < 0.05, f"final {fe:.4f} m\n{detail}"
     assert code == 0, detail
-    if not attach:
+    if not attach and "--set" not in cmd:
         _RESULTS[s["interface"] + ("-v1.15" if "--v1.15" in cmd else "")] = s
     print(f"\n{cmd}: final {fe * 1000:.1f} mm, RMS {rms * 1000:.1f} mm, peak tilt {s['peak_tilt_deg']:.1f} deg, "
           f"{s['real_time_factor']:.2f}x real time")
