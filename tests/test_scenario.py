@@ -401,7 +401,8 @@ def test_expectation_check() -> None:
     assert Expectation("settling_time_s", min=1.0, max=5.0).describe() == "settling_time_s >= 1 and <= 5"
     with pytest.raises(ParamError):
         Expectation("no_such_metric", max=1.0)
-    assert len(METRIC_NAMES) == 21 and "estimator_rms_error_psi" in METRIC_NAMES
+    assert len(set(METRIC_NAMES)) == len(METRIC_NAMES)
+    assert {"estimator_rms_error_psi", "rms_position_error_raw_m", "settling_lag_s"} <= set(METRIC_NAMES)
 
 
 def test_controller_config_defaults_follow_the_paper() -> None:
