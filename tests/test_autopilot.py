@@ -733,3 +733,13 @@ def test_odometry_from_the_simulator_gives_the_estimate_float_precision():
     b.drain()
     assert len([x for x in b.hil_log if x.get_type() == "HIL_ACTUATOR_CONTROLS"]) == n_acts + 1
     assert b.ap.estimate.position_m[0] == pytest.approx(0.001234, abs=1e-7)  # east, below 1e-7 deg
+
+
+def test_odometry_can_come_at_px4s_cadence_whatever_is_asked():
+    # PX4 SITL in lockstep gave ODOMETRY every 8 ms when asked for 4 ms (docs/px4.md)
+    b = ready_bench(api_odometry_min_interval_us=8000)
+    assert b.ack(m.MAV_CMD_SET_MESSAGE_INTERVAL, float(m.MAVLINK_MSG_ID_ODOMETRY), 4000.0) == m.MAV_RESULT_ACCEPTED
+    start = len(b.api_log)
+    b.step(100)  # 0.4 s of 4 ms steps
+    stamps = [o.time_usec for o in b.of_type("ODOMETRY", start)]
+    assert len(stamps) > 10 and min(np.diff(stamps)) >= 8000

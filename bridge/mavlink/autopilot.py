@@ -322,6 +322,10 @@ class AutopilotConfig:
     # are asked at the simulator's own step once two HIL_SENSORs show it (at most this interval; e.g. 1000 us
     # for a 1 kHz loop), and the mock's own cycle (failsafe controller, battery) follows that step
     hil_battery_interval_us: int = 1_000_000
+    # The shortest ODOMETRY interval a companion gets, whatever it asks: PX4 SITL gave 8000 us (125 Hz)
+    # in lockstep to a request for 4000 (docs/px4.md); 0 = the interval asked (the mock's default, so
+    # that a 1 kHz companion flies at 1 kHz as in process).
+    api_odometry_min_interval_us: int = 0
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     links: tuple[str, ...] = ("onboard",)
     params: tuple[tuple[str, float], ...] = ()
@@ -345,7 +349,7 @@ class AutopilotConfig:
         for name in ("companion_wait_us", "companion_gate_us", "companion_gate_start_us", "truth_wait_us",
                      "hil_state_interval_us", "hil_esc_interval_us", "hil_odometry_interval_us",
                      "hil_battery_interval_us", "heartbeat_interval_us", "idle_status_interval_us",
-                     "max_datagram_bytes"):
+                     "max_datagram_bytes", "api_odometry_min_interval_us"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"{name}: expected an integer >= 0, found {v!r}")
@@ -1433,6 +1437,8 @@ class MockAutopilot:
             s.interval_us = ln.default_us.get(mid, 0)
         else:
             s.interval_us = max(1, int(round(p2)))
+        if mid == _ID_ODOMETRY and s.interval_us > 0:
+            s.interval_us = max(s.interval_us, self.config.api_odometry_min_interval_us)
         s.next_due_us = -1  # due at the next cycle, then every interval from there
         return _ACK_ACCEPTED
 

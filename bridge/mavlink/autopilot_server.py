@@ -363,6 +363,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--free-run", action="store_true", help="no lockstep: the host clock drives the autopilot")
     p.add_argument("--no-companion-lockstep", action="store_true",
                    help="never wait for the companion's setpoint before answering a HIL step")
+    p.add_argument("--odometry-min-interval-us", type=int, default=0, metavar="US",
+                   help="the shortest ODOMETRY interval given to a companion, as PX4 SITL's 8000 us (125 Hz) in "
+                        "lockstep (default 0: the interval asked)")
     p.add_argument("--wait-companion", type=float, default=0.0, metavar="S",
                    help="hold an early HIL step (at 0.2 s of simulated time) until a lockstep companion "
                         "answers, at most S wall seconds: a mock run is then deterministic (default 0: off)")
@@ -429,7 +432,8 @@ def _config_from_args(args: argparse.Namespace) -> tuple[AutopilotConfig, Any]:
                           companion_lockstep=not args.no_companion_lockstep, estimator=est, links=links,
                           params=tuple(params), esc_mode=esc_mode, seed=args.seed,
                           trusted_system_ids=tuple(getattr(args, "trusted_sysid", None) or ()),
-                          companion_gate_us=int(round(max(args.wait_companion, 0.0) * 1e6)))
+                          companion_gate_us=int(round(max(args.wait_companion, 0.0) * 1e6)),
+                          api_odometry_min_interval_us=max(0, int(args.odometry_min_interval_us)))
     return cfg, nominal
 
 
