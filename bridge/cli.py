@@ -1,7 +1,9 @@
 """The ``quadlink`` command line.
 
     quadlink run SCENARIO [--controller NAME] [--out DIR] [--seed N] [--set key.path=value ...] [--mode inprocess]
+                 [--no-figures]
     quadlink validate SCENARIO [--set ...]
+    quadlink export RUN_DIR --csv [--all] [--out PATH]   (the binary logs as CSV, %.17g)
     quadlink compare SCENARIO --controllers robust,nominal,px4_pid [--out DIR] [--seed N] [--set ...]
     quadlink sim | autopilot | offboard | proxy ...   (MAVLink programs, see their --help)
     quadlink bench [--quick] [--json [PATH]]    (speed ratios measured side by side)
@@ -62,6 +64,18 @@ def _parser() -> argparse.ArgumentParser:
                      help="px4 mode, actuators interface: the mixer of the attached PX4's airframe "
                           "(quad_x: quadlink's airframe; quad_w: PX4's iris)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar even on a terminal")
+    run.add_argument("--no-figures", action="store_true",
+                     help="write the report without its PNG figures (the log keeps every series)")
+    exp = sub.add_parser("export", help="write a run's binary logs (log.f64, ...) as CSV")
+    exp.add_argument("run_dir", metavar="RUN_DIR", help="a run directory (or one .f64 log)")
+    exp.add_argument("--csv", action="store_true", required=True,
+                     help="CSV: the log's column names as the header, every value %%.17g (exact), one row a line")
+    exp.add_argument("--all", action="store_true",
+                     help="every log of the run directory (log, and sim_truth/offboard for MAVLink runs), "
+                          "each to NAME.csv")
+    exp.add_argument("--out", metavar="PATH", default=None,
+                     help="the CSV file (default RUN_DIR/log.csv); with --all, or an existing directory: the "
+                          "directory the CSVs go to (default RUN_DIR)")
     val = sub.add_parser("validate", help="check a scenario file and exit")
     _scenario_args(val)
     cmp_ = sub.add_parser("compare", help="fly one scenario with several controllers on the identical plant")
@@ -99,6 +113,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if argv and argv[0] in ("sim", "autopilot", "offboard", "proxy", "bench", "campaign", "replicate"):
         return _delegate(argv[0], argv[1:])
     args = _parser().parse_args(argv)
+    if args.command == "export":
+        return _export(args)
     from .scenario import ScenarioError
 
     try:
@@ -126,7 +142,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.mode == "mock":
             from .mock_run import run_mock
 
-            res = run_mock(scenario, args.out, progress=prog, interface=args.interface or "actuators")
+            res = run_mock(scenario, args.out, progress=prog, interface=args.interface or "actuators",
+                           figures=not args.no_figures)
         elif args.mode == "px4":
             from .mock_run import run_px4
             from .px4_sitl import default_launcher
@@ -139,9 +156,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 return EXIT_BAD_INPUT
             res = run_px4(scenario, args.out, progress=prog, interface=interface, free_run=args.free_run,
                           launcher=launcher, version="v1.15" if args.px4_v115 else "v1.13",
-                          instance=args.px4_instance, mixer=args.mixer, speed=args.sim_speed)
+                          instance=args.px4_instance, mixer=args.mixer, speed=args.sim_speed,
+                          figures=not args.no_figures)
         else:
-            res = run_inprocess(scenario, args.out, progress=prog)
+            res = run_inprocess(scenario, args.out, progress=prog, figures=not args.no_figures)
         _print_result(res.summary, res.out_dir)
         return res.exit_code
     if args.command == "compare":
@@ -151,6 +169,40 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"comparison written to {out / 'compare.md'}")
         return code
     return EXIT_BAD_INPUT
+
+
+def _export(args: argparse.Namespace) -> int:
+    """``quadlink export RUN_DIR --csv [--all] [--out PATH]``: binary logs -> CSV; 2 when there is none."""
+    from .logging import LOG_FILE, LOG_SUFFIX, RUN_LOGS, columns_path, export_csv
+
+    src = Path(args.run_dir)
+    if src.is_file() and src.suffix == LOG_SUFFIX:
+        run_dir, names = src.parent, [src.name]
+    elif src.is_dir():
+        run_dir = src
+        names = [n for n in RUN_LOGS if (src / n).exists()] if args.all else [LOG_FILE]
+    else:
+        print(f"quadlink export: {src}: not a run directory or a {LOG_SUFFIX} log", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    missing = [n for n in names if not (run_dir / n).exists() or not columns_path(run_dir / n).exists()]
+    if missing or not names:
+        print(f"quadlink export: {run_dir}: no binary log {', '.join(missing or [LOG_FILE])} "
+              f"(with its {columns_path(LOG_FILE).name})", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    out = Path(args.out) if args.out else None
+    to_dir = out is None or args.all or len(names) > 1 or out.is_dir()
+    code = 0
+    for name in names:
+        dst = ((out or run_dir) / (Path(name).stem + ".csv")) if to_dir else out
+        try:
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            rows = export_csv(run_dir / name, dst)
+        except (OSError, ValueError) as e:
+            print(f"quadlink export: {run_dir / name}: {e}", file=sys.stderr)
+            code = 1
+            continue
+        print(f"{dst}: {rows} rows (from {run_dir / name})")
+    return code
 
 
 def _print_result(s: dict, out: Path) -> None:

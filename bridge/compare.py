@@ -6,7 +6,7 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from .logging import read_log
+from .logging import LOG_FILE, read_log
 from .runner import run_inprocess, with_controller
 from .scenario import Scenario
 
@@ -26,7 +26,8 @@ def run_comparison(scenario: Scenario, controllers: Sequence[str], out_dir: str 
     code = 0
     for name in controllers:
         res = run_inprocess(with_controller(scenario, name), out / name, progress=progress)
-        runs.append((name, read_log(res.out_dir / "log.csv"), res.summary))
+        log = res.log if res.log is not None else read_log(res.out_dir / LOG_FILE)  # read once, by the run
+        runs.append((name, log, res.summary))
         if res.summary["status"] not in ("completed", "crashed"):
             code = 1
     write_comparison(out, runs)

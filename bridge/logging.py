@@ -1,30 +1,56 @@
-"""Streamed CSV run log: one row per controller step (docs/architecture.md, "Log").
+"""Binary run logs: one float64 row per step, appended in blocks (docs/architecture.md, "Log").
 
-How it works: ``LogWriter`` writes the header once, then copies every row into a
-preallocated float64 block (``write_row`` is one numpy slice assignment, no
-formatting, no allocation). When the block is full, on ``flush()`` and on
-``close()`` the block is formatted with one ``%``-format call and appended to
-the open file. ``close()`` is idempotent and safe to call from a ``finally``
-after the run raised: what was written is flushed and the file stays a valid
-CSV (header + whole rows).
+A log is two files:
 
-Floats are written with ``%.17g``: exact round-trip for float64 and a pure
-function of the value, so two identical runs produce byte-identical logs.
-NaN and infinities are written as ``nan``/``inf`` and read back as such.
-CSV rather than Parquet: it streams with the standard library and every tool
-reads it (architecture.md).
+- ``NAME.columns.json``, written once, first (atomically: a temporary file
+  renamed into place): ``{"format": "quadlink-log", "version": 1, "dtype":
+  "<f8", "columns": [...]}``;
+- ``NAME.f64``, the rows: raw little-endian float64, ``len(columns)`` values a
+  row, rows one after another, no header and nothing ever rewritten.
+
+How it works: ``LogWriter`` copies every row into a preallocated float64 block
+(``write_row`` is one numpy slice assignment: no formatting, no allocation).
+When the block is full, on ``flush()`` and on ``close()`` the block's bytes
+are appended to the data file in one unbuffered ``write``. ``close()`` is
+idempotent and safe in a ``finally`` after the run raised.
+
+Why binary and why this layout: no formatting cost in the loop (``%.17g``
+was a fifth of a 1 kHz step) and none reading it back (``np.loadtxt`` took
+seconds and ~0.5 GB for a 20 s run); exact by construction (the bits
+themselves: NaN, -0.0, subnormals); deterministic (two identical runs give
+byte-identical files whatever the block size); and readable after a crash by
+construction: the data file is append-only, so a file cut at any byte is
+whole rows plus at most one partial row, which ``read_log`` drops (rows =
+size // row bytes). Nothing to repair, no header to patch at close (an
+``.npy`` would need its shape rewritten, and a reader that ignores it after a
+crash). Any tool reads it: ``np.fromfile(path).reshape(-1, len(columns))``,
+``np.memmap``, MATLAB ``fread``, ... CSV is an export (``export_csv``,
+``quadlink export RUN_DIR --csv``), with the same header and ``%.17g`` rows
+as the CSV logs this replaced.
 """
 
 from __future__ import annotations
 
-import io
+import json
 import os
 from collections.abc import Sequence
+from pathlib import Path
 from types import TracebackType
 
 import numpy as np
 
-FLOAT_FORMAT = "%.17g"  # 17 significant digits: every float64 round-trips exactly
+FLOAT_FORMAT = "%.17g"  # CSV export: 17 significant digits, every float64 round-trips exactly
+DTYPE = np.dtype("<f8")  # little-endian float64 on every machine
+FORMAT_NAME = "quadlink-log"
+FORMAT_VERSION = 1
+LOG_SUFFIX = ".f64"
+COLUMNS_SUFFIX = ".columns.json"
+
+# The logs of a run directory (bridge.runner, bridge.mock_run): name -> file.
+LOG_FILE = "log.f64"  # the run's log, one row per controller step (architecture.md "Log")
+TRUTH_FILE = "sim_truth.f64"  # MAVLink runs: the simulator's truth after every HIL step (bridge.truthlog)
+OFFBOARD_FILE = "offboard.f64"  # MAVLink runs: the companion's control steps (bridge.mavlink.offboard)
+RUN_LOGS = (LOG_FILE, TRUTH_FILE, OFFBOARD_FILE)
 
 
 def standard_columns(n_motors: int = 4) -> tuple[str, ...]:
@@ -57,37 +83,54 @@ def standard_columns(n_motors: int = 4) -> tuple[str, ...]:
 STANDARD_COLUMNS: tuple[str, ...] = standard_columns(4)
 
 
+def columns_path(path: str | os.PathLike[str]) -> Path:
+    """The column file of a log: ``log.f64`` -> ``log.columns.json``."""
+    p = Path(path)
+    return p.with_name((p.stem if p.suffix == LOG_SUFFIX else p.name) + COLUMNS_SUFFIX)
+
+
+def _check_columns(columns: Sequence[str]) -> tuple[str, ...]:
+    cols = tuple(str(c) for c in columns)
+    if not cols:
+        raise ValueError("LogWriter: at least one column is needed")
+    if len(set(cols)) != len(cols):
+        dup = sorted({c for c in cols if cols.count(c) > 1})
+        raise ValueError(f"LogWriter: duplicate column names {dup}")
+    # names become the CSV export's header: keep them plain
+    bad = [c for c in cols if not c or any(ch in c for ch in ',"\n\r ')]
+    if bad:
+        raise ValueError(f"LogWriter: column names must be non-empty without comma, quote, space or newline: {bad}")
+    return cols
+
+
 class LogWriter:
-    """Append-only CSV log with a fixed set of float columns.
+    """Append-only binary log with a fixed set of float64 columns.
 
     ``LogWriter(path, columns, buffer_rows=512)``; ``write_row(values)`` with
     ``values`` of shape ``(len(columns),)``; ``flush()``; ``close()``; also a
-    context manager. The file is created (truncated) at construction.
+    context manager. ``path`` is the data file (``.f64``); the column file
+    (``columns_path(path)``) is written first, then the data file is created
+    (truncated), so a reader sees a valid, empty log from the start.
     """
 
     def __init__(self, path: str | os.PathLike[str], columns: Sequence[str], *, buffer_rows: int = 512) -> None:
-        cols = tuple(str(c) for c in columns)
-        if not cols:
-            raise ValueError("LogWriter: at least one column is needed")
-        if len(set(cols)) != len(cols):
-            dup = sorted({c for c in cols if cols.count(c) > 1})
-            raise ValueError(f"LogWriter: duplicate column names {dup}")
-        bad = [c for c in cols if not c or any(ch in c for ch in ',"\n\r ')]
-        if bad:
-            raise ValueError(f"LogWriter: column names must be non-empty without comma, quote, space or newline: {bad}")
+        cols = _check_columns(columns)
         if buffer_rows < 1:
             raise ValueError("LogWriter: buffer_rows must be >= 1")
         self.path = os.fspath(path)
+        if self.path.lower().endswith(".csv"):
+            raise ValueError(f"LogWriter: {self.path}: the log is binary (name it .f64); "
+                             "CSV is an export (bridge.logging.export_csv, quadlink export RUN_DIR --csv)")
         self.columns = cols
-        self._buf = np.empty((int(buffer_rows), len(cols)), dtype=np.float64)
+        self._buf = np.empty((int(buffer_rows), len(cols)), dtype=DTYPE)
         self._n = 0  # rows in the buffer
         self._rows_written = 0  # rows already in the file
-        self._row_fmt = ",".join([FLOAT_FORMAT] * len(cols)) + "\n"
-        self._full_fmt = self._row_fmt * int(buffer_rows)  # one format call per full block
-        # newline="" so the file has "\n" line ends on every OS (byte-identical logs).
-        self._file: io.TextIOWrapper | None = open(self.path, "w", encoding="utf-8", newline="")
-        self._file.write(",".join(cols) + "\n")
-        self._file.flush()  # a reader sees a valid (header-only) CSV from the start
+        meta = columns_path(self.path)
+        tmp = meta.with_name(meta.name + ".tmp")
+        tmp.write_text(_columns_json(cols), encoding="utf-8")
+        os.replace(tmp, meta)  # never a half-written column file
+        # Unbuffered: one write() per block straight to the OS, nothing held back in a Python buffer.
+        self._file = open(self.path, "wb", buffering=0)
 
     @property
     def n_rows(self) -> int:
@@ -99,7 +142,7 @@ class LogWriter:
         return self._file is None
 
     def write_row(self, values: np.ndarray | Sequence[float]) -> None:
-        """Copy one row into the buffer (cheap); writes the block to the file when it is full."""
+        """Copy one row into the buffer (cheap); appends the block to the file when it is full."""
         if self._file is None:
             raise ValueError(f"LogWriter: write_row on a closed log ({self.path})")
         # Slice assignment checks the length (a wrong-length array raises ValueError).
@@ -109,20 +152,19 @@ class LogWriter:
             self._write_block()
 
     def _write_block(self) -> None:
-        n = self._n
-        if n == 0 or self._file is None:
+        n, f = self._n, self._file
+        if n == 0 or f is None:
             return
-        fmt = self._full_fmt if n == self._buf.shape[0] else self._row_fmt * n
-        self._file.write(fmt % tuple(self._buf[:n].ravel().tolist()))
+        view = memoryview(self._buf[:n]).cast("B")  # the block's bytes, no copy
+        done = 0
+        while done < len(view):  # a raw write may be partial
+            done += f.write(view[done:])
         self._rows_written += n
         self._n = 0
 
     def flush(self) -> None:
-        """Write buffered rows and flush the file to the OS."""
-        if self._file is None:
-            return
+        """Append the buffered rows to the file (visible to readers from now on)."""
         self._write_block()
-        self._file.flush()
 
     def close(self) -> None:
         """Flush and close; idempotent, safe in ``finally`` after an exception."""
@@ -142,27 +184,123 @@ class LogWriter:
                  tb: TracebackType | None) -> None:
         self.close()
 
-    def __del__(self) -> None:  # last resort: never leave a half-written block behind
+    def __del__(self) -> None:  # last resort: never leave a block behind in memory
         try:
             self.close()
         except Exception:
             pass
 
 
+def _columns_json(cols: tuple[str, ...]) -> str:
+    return json.dumps({"format": FORMAT_NAME, "version": FORMAT_VERSION, "dtype": DTYPE.str,
+                       "layout": "row-major rows of len(columns) values, no header; "
+                                 "rows = file size // (8 * len(columns)), a trailing partial row is dropped",
+                       "columns": list(cols)}, indent=1) + "\n"
+
+
+def read_columns(path: str | os.PathLike[str]) -> tuple[str, ...]:
+    """The column names of the log ``path`` (its ``.columns.json``); ValueError if it is not a quadlink log."""
+    meta = columns_path(path)
+    try:
+        doc = json.loads(meta.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        if os.fspath(path).lower().endswith(".csv"):
+            raise ValueError(f"read_log: {os.fspath(path)} is a CSV export; read it with "
+                             "numpy.loadtxt(path, delimiter=',', skiprows=1)") from None
+        raise
+    except ValueError as exc:
+        raise ValueError(f"read_log: {meta}: not JSON ({exc})") from None
+    if not isinstance(doc, dict) or doc.get("format") != FORMAT_NAME:
+        raise ValueError(f"read_log: {meta}: not a quadlink log column file")
+    if doc.get("version") != FORMAT_VERSION or doc.get("dtype") != DTYPE.str:
+        raise ValueError(f"read_log: {meta}: version {doc.get('version')!r}, dtype {doc.get('dtype')!r}; "
+                         f"this reader knows version {FORMAT_VERSION}, {DTYPE.str}")
+    cols = doc.get("columns")
+    if not isinstance(cols, list) or not cols or not all(isinstance(c, str) for c in cols):
+        raise ValueError(f"read_log: {meta}: no column list")
+    return tuple(cols)
+
+
+def log_row_count(path: str | os.PathLike[str], n_columns: int | None = None) -> int:
+    """Whole rows in the log's data file now (0 when absent): its size // the row's bytes. Costs a stat."""
+    try:
+        n = n_columns if n_columns is not None else len(read_columns(path))
+        return os.stat(path).st_size // (DTYPE.itemsize * n)
+    except (OSError, ValueError):
+        return 0
+
+
 def read_log(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
     """Read a log written by ``LogWriter``: column name -> float64 array (rows in file order).
 
-    A log with a header and no rows gives zero-length arrays.
+    The whole rows (a trailing partial row, from a writer that died
+    mid-block, is dropped) are read in large blocks straight into one
+    column-major array, so each column is a contiguous array (all of them
+    views of that one array) and the memory is the log's size plus one
+    block. A log with no rows gives zero-length arrays.
     """
-    with open(path, encoding="utf-8", newline="") as f:
-        header = f.readline().rstrip("\r\n")
-        if not header:
-            raise ValueError(f"read_log: {os.fspath(path)} has no header")
-        names = header.split(",")
-        body = f.read()
-    if not body.strip():
-        return {name: np.empty(0, dtype=np.float64) for name in names}
-    data = np.loadtxt(io.StringIO(body), delimiter=",", dtype=np.float64, ndmin=2)
-    if data.shape[1] != len(names):
-        raise ValueError(f"read_log: {os.fspath(path)}: {data.shape[1]} fields per row, header has {len(names)}")
-    return {name: np.ascontiguousarray(data[:, j]) for j, name in enumerate(names)}
+    cols = read_columns(path)
+    nc = len(cols)
+    with open(path, "rb") as f:
+        n_rows = os.fstat(f.fileno()).st_size // (DTYPE.itemsize * nc)
+        by_column = np.empty((nc, n_rows), dtype=np.float64)
+        done = 0
+        block = max(1, READ_BLOCK_BYTES // (DTYPE.itemsize * nc))
+        while done < n_rows:
+            k = min(block, n_rows - done)
+            rows = np.fromfile(f, dtype=DTYPE, count=k * nc)
+            k = rows.size // nc
+            if k == 0:  # the file was cut between the stat and the read
+                break
+            by_column[:, done:done + k] = rows[:k * nc].reshape(k, nc).T
+            done += k
+    if done < n_rows:
+        by_column = by_column[:, :done].copy()
+    return {name: by_column[j] for j, name in enumerate(cols)}
+
+
+READ_BLOCK_BYTES = 4 << 20  # read_log's block: large enough for few reads, small beside a long log
+
+
+def read_last_row(path: str | os.PathLike[str]) -> dict[str, float] | None:
+    """The newest whole row of a log being written (one seek and one read, however long the log), or None."""
+    try:
+        cols = read_columns(path)
+        row_bytes = DTYPE.itemsize * len(cols)
+        with open(path, "rb") as f:
+            n = os.fstat(f.fileno()).st_size // row_bytes
+            if n == 0:
+                return None
+            f.seek((n - 1) * row_bytes)
+            raw = f.read(row_bytes)
+    except (OSError, ValueError):
+        return None
+    if len(raw) != row_bytes:
+        return None
+    return dict(zip(cols, np.frombuffer(raw, dtype=DTYPE).tolist()))
+
+
+def export_csv(path: str | os.PathLike[str], csv_path: str | os.PathLike[str], *, block_rows: int = 4096) -> int:
+    """Write the log ``path`` as CSV to ``csv_path``; returns the rows written.
+
+    The header is the column names joined by commas, every value ``%.17g``
+    (exact round trip; ``nan``/``inf`` as such), "\\n" line ends: the CSV logs
+    of before the binary log, byte for byte. Streams in blocks: memory stays
+    small however long the log.
+    """
+    cols = read_columns(path)
+    nc = len(cols)
+    row_fmt = ",".join([FLOAT_FORMAT] * nc) + "\n"
+    rows = 0
+    with open(path, "rb") as src, open(csv_path, "w", encoding="utf-8", newline="") as dst:
+        total = os.fstat(src.fileno()).st_size // (DTYPE.itemsize * nc)
+        dst.write(",".join(cols) + "\n")
+        while rows < total:
+            k = min(block_rows, total - rows)
+            block = np.fromfile(src, dtype=DTYPE, count=k * nc)
+            k = block.size // nc
+            if k == 0:
+                break
+            dst.write((row_fmt * k) % tuple(block[:k * nc].tolist()))
+            rows += k
+    return rows

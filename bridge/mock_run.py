@@ -4,12 +4,12 @@ How it works. The resolved scenario is written to ``out/scenario.yaml`` so the
 three programs fly exactly the same thing. Then, on free loopback ports:
 
 1. ``quadlink sim``        — the simulator, HIL TCP server, lockstep, as fast as possible,
-                             writing the ground truth after every HIL step (``sim_truth.csv``);
+                             writing the ground truth after every HIL step (``sim_truth.f64``);
 2. ``quadlink autopilot``  — the mock autopilot, HIL TCP client of the simulator
                              (retrying, as PX4 does), MAVLink on UDP to the companion;
 3. ``quadlink offboard``   — the paper's controller as a companion program: arms,
                              switches to OFFBOARD, flies the reference, lands, disarms,
-                             writing every control step (``offboard.csv``).
+                             writing every control step (``offboard.f64``).
 
 Rates and clocks, so that a mock run flies what ``--mode inprocess`` flies:
 
@@ -40,8 +40,9 @@ PX4's mixer is in the loop (the companion inverts it exactly, see
 
 When the companion exits (or the wall-clock bound runs out) the autopilot and
 the simulator are stopped with SIGINT (then SIGKILL), and the two logs are
-joined on the HIL clock into the same ``log.csv``/``summary.json``/report as
-an in-process run, plus the MAVLink link statistics (``summary["mavlink"]``:
+joined on the HIL clock into the same ``log.f64``/``summary.json``/report as
+an in-process run (each log read once: the join, the summary and the report
+share what was read), plus the MAVLink link statistics (``summary["mavlink"]``:
 per link the messages of each type both ways, sequence drops, CRC and other
 parse errors, and the round-trip latencies: TIMESYNC, the lockstep wait for
 the companion and the HIL step's wall time; the raw per-program statistics
@@ -65,7 +66,8 @@ import numpy as np
 import yaml
 
 from .faults import LinkFaultConfig
-from .logging import LogWriter, read_log, standard_columns
+from .logging import (LOG_FILE, OFFBOARD_FILE, TRUTH_FILE, LogWriter, log_row_count, read_last_row, read_log,
+                      standard_columns)
 from .px4_sitl import Px4LaunchError, die_with_parent
 from .runner import Progress, RunResult, _write_report, default_out_dir, summarize
 from .scenario import Scenario, scenario_to_dict
@@ -105,14 +107,6 @@ def _stop(p: subprocess.Popen, wait_s: float = 5.0, grace_s: float = 0.0) -> int
     return p.returncode
 
 
-def _count_rows(path: Path) -> int:
-    try:
-        with open(path, "rb") as f:
-            return max(sum(1 for _ in f) - 1, 0)
-    except OSError:
-        return 0
-
-
 PX4_STEP_US = 4000  # PX4 SITL's HIL step (250 Hz)
 LANDING_WAIT_S = 60.0  # wall-clock bound on the autopilot's failsafe landing after the companion has gone
 
@@ -120,7 +114,7 @@ LANDING_WAIT_S = 60.0  # wall-clock bound on the autopilot's failsafe landing af
 def run_mock(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, *,
              progress: bool | None = None, write_report: bool = True, wall_timeout_s: float | None = None,
              control_rate_hz: float | None = None, interface: str = "actuators",
-             wait_companion_s: float = 10.0) -> RunResult:
+             wait_companion_s: float = 10.0, figures: bool = True) -> RunResult:
     """Simulator + mock autopilot + companion, lockstep through the whole chain, as fast as possible.
 
     The HIL step is the controller period (``control_rate_hz``, default the
@@ -152,7 +146,7 @@ def run_mock(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, 
                                 "--wind-clock", "takeoff"],
                       autopilot_args=autopilot_args,
                       airframe="quad_x", interface=interface, progress=progress, write_report=write_report,
-                      wall_timeout_s=wall_timeout_s, control_rate_hz=rate, step_us=step_us)
+                      wall_timeout_s=wall_timeout_s, control_rate_hz=rate, step_us=step_us, figures=figures)
 
 
 def lockstep_survives(faults: LinkFaultConfig | None) -> bool:
@@ -172,7 +166,7 @@ def run_px4(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, *
             progress: bool | None = None, write_report: bool = True, wall_timeout_s: float | None = None,
             control_rate_hz: float = 1e6 / PX4_STEP_US, interface: str = "rates", free_run: bool = False,
             launcher: str | os.PathLike[str] | None = None, version: str = "v1.13", instance: int | None = None,
-            mixer: str = "quad_x", speed: float = 0.0) -> RunResult:
+            mixer: str = "quad_x", speed: float = 0.0, figures: bool = True) -> RunResult:
     """Simulator + companion against PX4 SITL: started here from ``launcher``, or already running.
 
     With a ``launcher`` (``bridge.px4_sitl``) PX4 runs in ``out/px4`` on
@@ -220,7 +214,7 @@ def run_px4(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, *
                       with_autopilot=False, sim_args=sim_args, autopilot_args=[], airframe=mixer,
                       interface=interface, progress=progress, write_report=write_report,
                       wall_timeout_s=wall_timeout_s, control_rate_hz=control_rate_hz, step_us=PX4_STEP_US,
-                      px4=px4, offboard_args=offboard_args, extra={"px4": {"version": version, "lockstep": not free_run,
+                      px4=px4, offboard_args=offboard_args, figures=figures, extra={"px4": {"version": version, "lockstep": not free_run,
                                               "instance": ports.instance, "started_by_quadlink": px4 is not None,
                                               "sim_speed": 1.0 if free_run else speed,
                                               "state_source": scenario.controller.state_source}})
@@ -230,7 +224,8 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
                sim_args: list[str], autopilot_args: list[str], airframe: str, interface: str,
                progress: bool | None, write_report: bool, wall_timeout_s: float | None, control_rate_hz: float,
                step_us: int, px4: Any = None, extra: dict[str, Any] | None = None,
-               landing_wait_s: float = LANDING_WAIT_S, offboard_args: list[str] | None = None) -> RunResult:
+               landing_wait_s: float = LANDING_WAIT_S, offboard_args: list[str] | None = None,
+               figures: bool = True) -> RunResult:
     out = Path(out_dir) if out_dir is not None else default_out_dir(scenario, f"{scenario.controller.name}-{mode}")
     out.mkdir(parents=True, exist_ok=True)
     resolved = out / "scenario.yaml"
@@ -296,7 +291,7 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
                 "proxy", str(resolved), "--link", link, "--listen", listen, "--forward", forward,
                 "--stats", str(out / f"proxy_{link}_stats.json")], out)
         procs["sim"] = _start("sim", ["sim", str(resolved), "--hil", sim_hil, *sim_args,
-                                      "--log", str(out / "sim_truth.csv"), "--stats", str(out / "sim_stats.json")], out)
+                                      "--log", str(out / TRUTH_FILE), "--stats", str(out / "sim_stats.json")], out)
         if with_autopilot:
             procs["autopilot"] = _start("autopilot", ["autopilot", "--hil", hil, "--mavlink", mav, "--scenario",
                                                       str(resolved), "--airframe", airframe,
@@ -305,7 +300,7 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
                                                       *autopilot_args], out)
         procs["offboard"] = _start("offboard", ["offboard", str(resolved), "--connect", comp_mav, "--airframe",
                                                 airframe, "--interface", interface, "--rate", f"{control_rate_hz:g}",
-                                                "--log", str(out / "offboard.csv"), "--stats",
+                                                "--log", str(out / OFFBOARD_FILE), "--stats",
                                                 str(out / "offboard_stats.json"), "--timeout", f"{bound:g}", *(offboard_args or [])], out)
         if px4 is not None:
             px4.start()
@@ -318,7 +313,7 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
             if status == "failed":
                 break
             if bar.enabled:  # counting the log's rows costs; only for a bar someone sees
-                bar.update(_count_rows(out / "offboard.csv") / control_rate_hz)
+                bar.update(log_row_count(out / OFFBOARD_FILE) / control_rate_hz)
             time.sleep(0.1)
         if status == "completed" and off.returncode not in (0, None):
             if off.returncode < 0:  # killed by a signal: it died, it did not give up
@@ -358,7 +353,10 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
             codes[name] = _stop(procs[name])
         bar.close()
     wall_s = time.perf_counter() - wall0
-    crashed = _join_logs(scenario, out, control_rate_hz)
+    # Each log is read once: the join, the summary and the report share these.
+    truth, comp = _read_if_there(out / TRUTH_FILE), _read_if_there(out / OFFBOARD_FILE)
+    crashed = _join_logs(scenario, out, control_rate_hz, truth=truth, comp=comp)
+    log = _read_if_there(out / LOG_FILE)
     if status == "completed" and crashed:
         status = "crashed"
     faults = _fault_stats(out, scenario, proxies)
@@ -366,13 +364,22 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
     more: dict[str, Any] = {"flight_end": flight["end"], "flight": flight, "early_exit": died}
     if faults:
         more["faults"] = faults
-    summary = summarize(scenario, out, status, error, wall_s, _flight_s(out), "" if not crashed else "see sim_truth.csv",
+    summary = summarize(scenario, out, status, error, wall_s, _flight_s(log), "" if not crashed else "see sim_truth.f64",
                         extra={"mode": mode, "interface": interface, "control_rate_hz": control_rate_hz,
                                "step_us": step_us, "process_exit_codes": codes,
-                               "mavlink": _link_stats(out, step_us), **more, **(extra or {})})
+                               "mavlink": _link_stats(out, step_us), **more, **(extra or {})}, log=log)
     if write_report:
-        _write_report(out, summary)
-    return RunResult(out, summary, summary["exit_code"])
+        given = {k: v for k, v in (("offboard", comp), ("sim_truth", truth)) if v}
+        _write_report(out, summary, log, figures=figures, run_logs=given)
+    return RunResult(out, summary, summary["exit_code"], log)
+
+
+def _read_if_there(path: Path) -> dict[str, np.ndarray]:
+    """A log, or {} when it is absent or unreadable (a program that died before writing it)."""
+    try:
+        return read_log(path)
+    except (OSError, ValueError):
+        return {}
 
 
 
@@ -381,31 +388,13 @@ def _fmt_s(t: float | None) -> str:
 
 
 def truth_tail(out: Path) -> dict[str, float] | None:
-    """The simulator's newest ground-truth row (``sim_truth.csv``, streamed every HIL step), or None.
+    """The simulator's newest ground-truth row (``sim_truth.f64``, appended as the HIL steps go), or None.
 
-    Read from the file's end, so it costs the same however long the run: the
+    The last whole row of the file (one seek, one read), so it costs the same however long the run: the
     vehicle time of an event seen from outside (a program that died) and the
     vehicle's state (landed, crashed, motor voltages) while the run goes on.
     """
-    path = out / "sim_truth.csv"
-    try:
-        with open(path, "rb") as f:
-            header = f.readline().decode("ascii", "replace").strip().split(",")
-            f.seek(0, os.SEEK_END)
-            size = f.tell()
-            f.seek(max(0, size - 16384))
-            tail = f.read().decode("ascii", "replace")
-    except OSError:
-        return None
-    for line in reversed(tail.split("\n")[1:]):  # the first piece: the header, or a cut-off row
-        vals = line.strip().split(",")
-        if len(vals) != len(header):
-            continue  # the row being written, or the header
-        try:
-            return {k: float(v) for k, v in zip(header, vals)}
-        except ValueError:
-            continue
-    return None
+    return read_last_row(out / TRUTH_FILE)
 
 
 def _vehicle_safe(row: dict[str, float] | None) -> bool:
@@ -522,11 +511,10 @@ def _flight_outcome(out: Path, crashed: bool, faults: dict[str, Any],
             "landing_wait": landing_wait, "vehicle_events": events}
 
 
-def _flight_s(out: Path) -> float:
-    try:
-        return float(read_log(out / "log.csv")["t_s"][-1])
-    except (OSError, IndexError, KeyError, ValueError):
-        return 0.0
+def _flight_s(log: dict[str, np.ndarray]) -> float:
+    """The joined log's last time [s] (0 when it has no row)."""
+    t = log.get("t_s")
+    return float(t[-1]) if t is not None and t.size else 0.0
 
 
 def _link_stats(out: Path, step_us: int) -> dict[str, Any]:
@@ -611,8 +599,11 @@ def clock_offset_us(truth: dict[str, np.ndarray]) -> float:
     return float(np.median(off)) if len(off) else 0.0
 
 
-def _join_logs(scenario: Scenario, out: Path, control_rate_hz: float) -> bool:
-    """Join the simulator's truth and the companion's steps into ``log.csv``; True if the vehicle crashed.
+def _join_logs(scenario: Scenario, out: Path, control_rate_hz: float, *,
+               truth: dict[str, np.ndarray] | None = None, comp: dict[str, np.ndarray] | None = None) -> bool:
+    """Join the simulator's truth and the companion's steps into ``log.f64``; True if the vehicle crashed.
+
+    ``truth``/``comp``: ``sim_truth.f64`` and ``offboard.f64`` already read (read here when None).
 
     The columns are an in-process run's (bridge.runner): the standard ones, the controller's telemetry
     (``ctl_`` where a name is also a standard column), the true channel variations delta_c and the ESC
@@ -624,8 +615,8 @@ def _join_logs(scenario: Scenario, out: Path, control_rate_hz: float) -> bool:
 
     n = scenario.plant.airframe.n_rotors
     std = list(standard_columns(n))
-    truth = read_log(out / "sim_truth.csv") if (out / "sim_truth.csv").exists() else {}
-    comp = read_log(out / "offboard.csv") if (out / "offboard.csv").exists() else {}
+    truth = truth if truth is not None else _read_if_there(out / TRUTH_FILE)
+    comp = comp if comp is not None else _read_if_there(out / OFFBOARD_FILE)
     known = set(std) | {"time_usec", "sp_0", "sp_1", "sp_2", "sp_3", "saturated", "u_1", "u_2", "u_3", "u_4",
                         "vx_ref_m_s", "vy_ref_m_s", "vz_ref_m_s", "psi_ref_rad"}
     tel = [c for c in comp if c not in known]  # the controller's telemetry, as the companion logged it
@@ -634,7 +625,7 @@ def _join_logs(scenario: Scenario, out: Path, control_rate_hz: float) -> bool:
     delta_cols = [f"delta_{c}" for c in CHANNELS] if all(m in comp for m in model) else []
     motor_cols = [c for c in motor_estimator_columns(n) if c in truth]
     cols = std + tel_cols + delta_cols + motor_cols
-    writer = LogWriter(out / "log.csv", cols)
+    writer = LogWriter(out / LOG_FILE, cols)
     crashed = False
     try:
         if not truth or not comp or len(comp.get("t_s", ())) == 0 or len(truth.get("time_usec", ())) == 0:

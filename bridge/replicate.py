@@ -3,7 +3,7 @@
 How it works. ``plan()`` lists the experiments (``Experiment``: a scenario
 file, the ``quadlink run`` options that vary it, the mode). ``run_replication``
 flies them one after the other into ``DIR/runs/<key>/`` (each a normal run
-directory: ``log.csv``, ``summary.json``), saying on stderr which one is
+directory: ``log.f64``, ``summary.json``), saying on stderr which one is
 flying, the command that reproduces it and what it gave. After each flight
 ``analyse`` reads the log once and keeps scalars and a few (n,) series; the
 log is then dropped, so memory stays at one log. Then it draws the figures
@@ -536,7 +536,7 @@ def run_replication(out_dir: str | os.PathLike[str] | None = None, *, quick: boo
     unless ``quick``, every scenario flown by its own controller met its
     expectations; 1 otherwise; 130 when interrupted.
     """
-    from .logging import read_log
+    from .logging import LOG_FILE, read_log
 
     out = Path(out_dir) if out_dir is not None else Path("runs") / f"replicate-{time.strftime('%Y%m%d-%H%M%S')}"
     out.mkdir(parents=True, exist_ok=True)
@@ -566,11 +566,14 @@ def run_replication(out_dir: str | os.PathLike[str] | None = None, *, quick: boo
                 continue
             wall = time.perf_counter() - w0
             summ = res.summary
-            try:
-                log = read_log(res.out_dir / "log.csv")
+            try:  # the run read its log once for its summary: reuse it
+                log = getattr(res, "log", None)
+                log = log if log is not None else read_log(res.out_dir / LOG_FILE)
             except (OSError, ValueError) as exc:
                 log = {}
                 say(f"      log unreadable: {exc}")
+            if getattr(res, "log", None) is not None:
+                res.log = None  # the analysis below keeps what it needs
             ana = analyse(log, sc)
             if exp.key == "5.2-robust":
                 figs.update(_main_figures(log, ana, figures_dir))

@@ -25,7 +25,7 @@ Runs through MAVLink (summary ``mode`` "mock" or "px4") get more from their run
 directory (``write_run_extras``, called by ``write_report``): the paper's
 Fig. 15 (Section 5.3, position and tracking error through PX4) for PX4 runs,
 what the companion flew on (``state_source``), its measured position
-(offboard.csv, the autopilot's estimate) against the truth (sim_truth.csv)
+(offboard.f64, the autopilot's estimate) against the truth (sim_truth.f64)
 joined on the HIL clock with the error RMS per axis, and PX4's own estimate
 from px4.ulg (pyulog) overlaid. A missing or broken file costs one line of
 the report, never the report.
@@ -40,15 +40,32 @@ import os
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import yaml
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
-import mpl_toolkits.mplot3d  # noqa: F401  (registers the "3d" projection)
-
 from .metrics import compute_metrics
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+
+def _canvas(figsize: tuple[float, float]) -> Figure:
+    """A bare Figure on the Agg canvas. matplotlib is imported here, at the first figure (~0.4 s), so a
+    report without figures (``quadlink run --no-figures``) never pays for it."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    import mpl_toolkits.mplot3d  # noqa: F401  (registers the "3d" projection)
+
+    fig = Figure(figsize=figsize)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _import_matplotlib() -> None:
+    """Import what figures need, before forking workers, so that each does not import it again."""
+    from matplotlib.backends import backend_agg  # noqa: F401
+    import mpl_toolkits.mplot3d  # noqa: F401
 
 MAX_POINTS = 2000  # per series; >= 2 points per pixel column of a 4-inch panel at 90 dpi
 DPI = 90
@@ -122,8 +139,7 @@ def _finish(ax: Any, ylabel: str, legend: bool = False) -> None:
 
 def _new_figure(rows: int, cols: int, title: str, width: float | None = None) -> tuple[Figure, np.ndarray]:
     # Fixed margins, not constrained layout: the layout solver cost ~40 % of the drawing time.
-    fig = Figure(figsize=(width or 4.2 * cols, 2.9 * rows + 0.5))
-    FigureCanvasAgg(fig)
+    fig = _canvas((width or 4.2 * cols, 2.9 * rows + 0.5))
     axes = np.atleast_2d(fig.subplots(rows, cols, squeeze=False))
     top = 1.0 - 0.55 / (2.9 * rows + 0.5)
     fig.subplots_adjust(left=0.08 if cols > 1 else 0.1, right=0.98, bottom=0.55 / (2.9 * rows + 0.5) + 0.04,
@@ -201,8 +217,7 @@ def _fig05_trajectory(log: Mapping[str, np.ndarray], out: Path, tel: Sequence[st
     key, title = "fig05_trajectory_3d", "Fig. 5: 3D trajectory"
     if not _has(log, "x_m", "y_m", "z_m"):
         return FigureResult(key, title, None, "position columns absent")
-    fig = Figure(figsize=(6.5, 6.0))
-    FigureCanvasAgg(fig)
+    fig = _canvas((6.5, 6.0))
     ax = fig.add_subplot(projection="3d")
     x, y, z = _arr(log, "x_m"), _arr(log, "y_m"), _arr(log, "z_m")
     step = max(1, math.ceil(x.size / MAX_POINTS))  # a path, not a signal: striding is fine
@@ -441,12 +456,20 @@ FIGURE_KEYS: tuple[str, ...] = tuple(k for k, _ in FIGURES)
 
 def write_plots(log: Mapping[str, np.ndarray], out_dir: str | os.PathLike[str],
                 telemetry_columns: Sequence[str] = (), *,
-                only: Iterable[str] | None = None) -> list[FigureResult]:
+                only: Iterable[str] | None = None, workers: int | None = None) -> list[FigureResult]:
     """Draw the paper's Figures 4-14 from a log into ``out_dir`` (PNG); one result per figure.
 
     ``telemetry_columns`` are the controller's telemetry names (where e2/xi
     columns are looked up); empty means "look in every log column". ``only``
-    restricts drawing to those keys of ``FIGURE_KEYS`` (about 0.5 s per figure).
+    restricts drawing to those keys of ``FIGURE_KEYS`` (about 0.3 s per figure).
+
+    ``workers``: processes drawing at once (default: the usable cores). Drawing is
+    matplotlib's CPU time, figure by figure, so the figures are shared out over
+    forked children, which inherit the log (nothing is copied or pickled); the
+    PNGs are the same bytes as drawn in one process. Only where fork is safe:
+    on a platform with fork and while this process runs no other thread
+    (a lock held by another thread at the fork would be held forever in the
+    child); otherwise, and for ``workers=1``, they are drawn here one by one.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -454,15 +477,68 @@ def write_plots(log: Mapping[str, np.ndarray], out_dir: str | os.PathLike[str],
     wanted = None if only is None else set(only)
     if wanted is not None and not wanted <= set(FIGURE_KEYS):
         raise ValueError(f"write_plots: unknown figure keys {sorted(wanted - set(FIGURE_KEYS))}")
-    results: list[FigureResult] = []
-    for key, fn in FIGURES:
-        if wanted is not None and key not in wanted:
-            continue
-        try:
-            results.append(fn(log, out, tel))
-        except Exception as exc:  # a broken figure must not lose the report; it says so
-            results.append(FigureResult(key, key, None, f"plot failed: {exc!r}"))
-    return results
+    jobs = [(k, fn) for k, fn in FIGURES if wanted is None or k in wanted]
+    n = min(len(jobs), workers if workers is not None else _usable_cores())
+    if n > 1 and _fork_is_safe():
+        _import_matplotlib()
+        return _draw_forked(jobs, log, out, tel, n)
+    return [_draw_one(key, fn, log, out, tel) for key, fn in jobs]
+
+
+def _draw_one(key: str, fn: FigFn, log: Mapping[str, np.ndarray], out: Path, tel: Sequence[str]) -> FigureResult:
+    try:
+        return fn(log, out, tel)
+    except Exception as exc:  # a broken figure must not lose the report; it says so
+        return FigureResult(key, key, None, f"plot failed: {exc!r}")
+
+
+def _usable_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def _fork_is_safe() -> bool:
+    import multiprocessing
+    import threading
+
+    return "fork" in multiprocessing.get_all_start_methods() and threading.active_count() == 1
+
+
+_FORKED: tuple[Any, ...] | None = None  # (jobs, log, out, tel) for the forked children, set only while drawing
+
+
+def _draw_job(i: int) -> FigureResult:
+    assert _FORKED is not None
+    jobs, log, out, tel = _FORKED
+    key, fn = jobs[i]
+    return _draw_one(key, fn, log, out, tel)
+
+
+def _draw_forked(jobs: list[tuple[str, FigFn]], log: Mapping[str, np.ndarray], out: Path, tel: Sequence[str],
+                 n: int) -> list[FigureResult]:
+    import multiprocessing
+
+    global _FORKED
+    _FORKED = (jobs, log, out, tel)
+    try:
+        with multiprocessing.get_context("fork").Pool(n) as pool:
+            # one figure a task, dearest first, so that the workers finish together; results in FIGURES order
+            order = sorted(range(len(jobs)), key=lambda i: -_FIGURE_COST.get(jobs[i][0], 1.0))
+            got = dict(zip(order, pool.map(_draw_job, order, chunksize=1)))
+    except (OSError, multiprocessing.ProcessError):  # cannot fork here: draw in this process
+        return [_draw_one(key, fn, log, out, tel) for key, fn in jobs]
+    finally:
+        _FORKED = None
+    return [got[i] for i in range(len(jobs))]
+
+
+# Relative drawing time of each figure (measured, paper run), for the order in which workers take them.
+_FIGURE_COST = {"fig13_motor_speed_estimators": 4.8, "fig11_current": 4.5, "fig14_current_estimators": 3.6,
+                "fig10_motor_speed": 3.7, "fig12_estimators": 3.2, "fig12b_estimators_attitude": 3.1,
+                "fig08_attitude": 3.0, "fig07_velocity": 2.9, "fig09_rates": 2.9, "fig06_position": 2.7,
+                "fig04_wind": 2.3, "fig05_trajectory_3d": 0.9}
 
 
 # ----------------------------------------------------------------------------- runs through MAVLink
@@ -531,7 +607,7 @@ class EstimateComparison:
     """The companion's measured position against the truth, joined on the HIL clock.
 
     ``t_s``, ``estimate``, ``truth``: per companion sample its flight time [s],
-    what it measured (offboard.csv, world z up) [m] and the truth at the HIL
+    what it measured (offboard.f64, world z up) [m] and the truth at the HIL
     step of its ``time_usec`` [m], shape (n, 3). ``truth_t_s``/``truth_xyz``:
     every HIL step of the flight window (for the plot). ``offset_us``: autopilot
     clock minus simulator clock; ``flight_offset_s``: flight time minus
@@ -550,20 +626,20 @@ class EstimateComparison:
 
 
 def compare_estimate(comp: Mapping[str, np.ndarray], truth: Mapping[str, np.ndarray]) -> EstimateComparison | str:
-    """Join offboard.csv (``comp``) and sim_truth.csv (``truth``) as ``_join_logs`` does; a reason string if not.
+    """Join offboard.f64 (``comp``) and sim_truth.f64 (``truth``) as ``_join_logs`` does; a reason string if not.
 
     Truth time = companion ``time_usec`` - the median autopilot clock offset
     (``bridge.mock_run.clock_offset_us``); each sample takes the last HIL step
-    at or before that time, so the truth here is the truth of log.csv.
+    at or before that time, so the truth here is the truth of log.f64.
     """
     from .mock_run import clock_offset_us  # lazy: pulls in the runner, which only MAVLink runs need
 
     need_c = ("t_s", "time_usec", "x_m", "y_m", "z_m")
     need_t = ("time_usec", "x_m", "y_m", "z_m")
     if not _has(comp, *need_c):
-        return "offboard.csv lacks " + ", ".join(c for c in need_c if not _has(comp, c))
+        return "offboard.f64 lacks " + ", ".join(c for c in need_c if not _has(comp, c))
     if not _has(truth, *need_t):
-        return "sim_truth.csv lacks " + ", ".join(c for c in need_t if not _has(truth, c))
+        return "sim_truth.f64 lacks " + ", ".join(c for c in need_t if not _has(truth, c))
     offset = clock_offset_us(dict(truth))
     tt = _arr(truth, "time_usec")
     tc = _arr(comp, "time_usec")
@@ -649,7 +725,7 @@ def _fig15_px4_position(log: Mapping[str, np.ndarray], out: Path, tel: Sequence[
     key, title = "fig15_px4_position", "Fig. 15: position and tracking error through PX4 SITL (paper Fig. 15)"
     need = [f"{a}_m" for a in AXES] + [f"{a}_ref_m" for a in AXES]
     if not _has(log, "t_s", *need):
-        return FigureResult(key, title, None, "position/reference columns absent in log.csv")
+        return FigureResult(key, title, None, "position/reference columns absent in the log")
     t = _arr(log, "t_s")
     fig, ax = _new_figure(2, 3, title)
     for j, a in enumerate(AXES):  # paper Fig. 15: (a-c) x1, y1, z1 (black) and reference (red dash-dot); (d-f) e
@@ -712,7 +788,7 @@ class RunExtras:
     lines: tuple[str, ...]
 
 
-def _read_csv(path: Path) -> dict[str, np.ndarray] | str:
+def _read_run_log(path: Path) -> dict[str, np.ndarray] | str:
     from .logging import read_log
 
     if not path.exists():
@@ -724,22 +800,28 @@ def _read_csv(path: Path) -> dict[str, np.ndarray] | str:
 
 
 def write_run_extras(out_dir: str | os.PathLike[str], summary: Mapping[str, Any],
-                     log: Mapping[str, np.ndarray] | None = None) -> RunExtras:
+                     log: Mapping[str, np.ndarray] | None = None, *, draw: bool = True,
+                     run_logs: Mapping[str, Any] | None = None) -> RunExtras:
     """The figures and report lines a run directory adds beyond Figures 4-14 (nothing for an in-process run).
 
-    - ``fig15_px4_position`` (paper Fig. 15) from log.csv (or ``log``) when ``is_px4_run``;
+    - ``fig15_px4_position`` (paper Fig. 15) from log.f64 (or ``log``) when ``is_px4_run``;
     - for MAVLink runs (``is_mavlink_run``): the state source, and
       ``fig_estimate_vs_truth`` with the estimate error RMS per axis
-      (``estimate_rms_error_<a>_m``) from offboard.csv and sim_truth.csv, with
+      (``estimate_rms_error_<a>_m``) from offboard.f64 and sim_truth.f64 (or
+      ``run_logs["offboard"]``/``["sim_truth"]``, already read), with
       PX4's logged estimate (px4.ulg, when present and readable) overlaid.
+    ``draw=False``: the lines and metrics without the figures.
     Never raises on a missing or broken file: the lines say what was not done.
     """
+    from .logging import LOG_FILE, OFFBOARD_FILE, TRUTH_FILE
+
     out = Path(out_dir)
     figures: list[FigureResult] = []
     metrics: dict[str, float] = {}
     lines: list[str] = []
-    if is_px4_run(summary):
-        run_log = log if log is not None else _read_csv(out / "log.csv")
+    given = run_logs or {}
+    if is_px4_run(summary) and draw:
+        run_log = log if log is not None else _read_run_log(out / LOG_FILE)
         if isinstance(run_log, str):
             figures.append(FigureResult("fig15_px4_position", "Fig. 15: position and tracking error through "
                                         "PX4 SITL (paper Fig. 15)", None, run_log))
@@ -768,19 +850,22 @@ def write_run_extras(out_dir: str | os.PathLike[str], summary: Mapping[str, Any]
     elif mode == "px4":
         lines += ["px4.ulg: not in the run directory (PX4's own log not read).", ""]
 
-    comp = _read_csv(out / "offboard.csv")
-    truth = _read_csv(out / "sim_truth.csv")
+    comp = given.get("offboard")
+    comp = comp if comp is not None else _read_run_log(out / OFFBOARD_FILE)
+    truth = given.get("sim_truth")
+    truth = truth if truth is not None else _read_run_log(out / TRUTH_FILE)
     title = "State estimate vs truth"
     cmp = compare_estimate(comp, truth) if not isinstance(comp, str) and not isinstance(truth, str) else (
         "; ".join(s for s in (comp, truth) if isinstance(s, str)))
     if isinstance(cmp, str):
         lines += [f"Estimate vs truth not computed: {_cell(cmp)}.", ""]
-        figures.append(FigureResult("fig_estimate_vs_truth", title, None, cmp))
+        if draw:
+            figures.append(FigureResult("fig_estimate_vs_truth", title, None, cmp))
         return RunExtras(tuple(figures), metrics, tuple(lines))
     for a in AXES:
         metrics[f"estimate_rms_error_{a}_m"] = cmp.rms_m[a]
     text = ", ".join(f"{a} {cmp.rms_m[a]:.4g} m" for a in AXES)
-    lines += [f"Estimate error (the companion's measured position, offboard.csv, minus the truth, sim_truth.csv, "
+    lines += [f"Estimate error (the companion's measured position, offboard.f64, minus the truth, sim_truth.f64, "
               f"at the HIL step of each of its {cmp.t_s.size} samples; truth time = time_usec - "
               f"{cmp.offset_us:.0f} us): RMS {text}.", ""]
     if ulog is not None:
@@ -792,7 +877,8 @@ def write_run_extras(out_dir: str | os.PathLike[str], summary: Mapping[str, Any]
         else:
             lines += ["PX4's logged estimate does not overlap the companion's flight window: not compared.", ""]
     note = "PX4's own log not overlaid (no readable px4.ulg)" if ulog is None and mode == "px4" else None
-    figures.append(_guarded("fig_estimate_vs_truth", lambda: _fig_estimate(cmp, ulog, source, out, note)))
+    if draw:
+        figures.append(_guarded("fig_estimate_vs_truth", lambda: _fig_estimate(cmp, ulog, source, out, note)))
     return RunExtras(tuple(figures), metrics, tuple(lines))
 
 
@@ -901,7 +987,8 @@ def split_summary(summary: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str,
 
 
 def write_report(out_dir: str | os.PathLike[str], summary: Mapping[str, Any], figures: Sequence[Any], *,
-                 log: Mapping[str, np.ndarray] | None = None, run_files: bool = True) -> Path:
+                 log: Mapping[str, np.ndarray] | None = None, run_files: bool = True, draw: bool = True,
+                 run_logs: Mapping[str, Any] | None = None) -> Path:
     """Write ``out_dir/report.md``: run info, metrics, expectations (pass/fail), figures; returns its path.
 
     ``summary``: scenario, controller, seed, status, crashed, crash_reason, ...
@@ -914,12 +1001,15 @@ def write_report(out_dir: str | os.PathLike[str], summary: Mapping[str, Any], fi
     With ``run_files`` the run directory's own files add what
     ``write_run_extras`` draws (PX4 runs: Fig. 15; MAVLink runs: the state
     source, the estimate-vs-truth figure and the estimate RMS rows, PX4's
-    px4.ulg); ``log`` saves re-reading log.csv for Fig. 15.
+    px4.ulg); ``log`` saves re-reading log.f64 for Fig. 15, ``run_logs``
+    (``offboard``, ``sim_truth``) re-reading those. ``draw=False``: no figure
+    is drawn here and the Figures section says so (``quadlink run --no-figures``).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     run, metrics, exps = split_summary(summary)
-    extras = write_run_extras(out, summary, log) if run_files else RunExtras((), {}, ())
+    extras = (write_run_extras(out, summary, log, draw=draw, run_logs=run_logs) if run_files
+              else RunExtras((), {}, ()))
     if extras.figures:  # a figure drawn here replaces one of the same key the caller passed
         keys = {f.key for f in extras.figures}
         figures = [f for f in figures if _fig_filename(f, out)[0] not in keys] + list(extras.figures)
@@ -941,7 +1031,7 @@ def write_report(out_dir: str | os.PathLike[str], summary: Mapping[str, Any], fi
                   "window empty, or the error never stayed in the settling band)."]
         if extras.metrics:
             lines += ["", "estimate_rms_error_*: the companion's measured position minus the truth, computed "
-                      "by this report from offboard.csv and sim_truth.csv (not in summary.json; "
+                      "by this report from offboard.f64 and sim_truth.f64 (not in summary.json; "
                       "see State estimate)."]
     else:
         lines.append("No metrics in the summary.")
@@ -964,6 +1054,9 @@ def write_report(out_dir: str | os.PathLike[str], summary: Mapping[str, Any], fi
         lines += ["## State estimate", ""] + list(extras.lines)
 
     lines += ["## Figures", ""]
+    if not draw and not figures:
+        lines += ["Not drawn (`quadlink run --no-figures`). The log (`log.f64`) has every series; "
+                  "`quadlink export RUN_DIR --csv` writes it as CSV.", ""]
     skipped: list[str] = []
     for f in figures:
         key, title, rel, note = _fig_filename(f, out)
@@ -1150,7 +1243,7 @@ def draw_fig15(log: Mapping[str, np.ndarray], out_dir: str | os.PathLike[str], *
     title = f"Fig. 15: position and tracking error through {through}"
     need = [f"{a}_m" for a in AXES] + [f"{a}_ref_m" for a in AXES]
     if not _has(log, "t_s", *need):
-        return FigureResult(key, title, None, "position/reference columns absent in log.csv")
+        return FigureResult(key, title, None, "position/reference columns absent in the log")
     t = _arr(log, "t_s")
     fig, ax = _new_figure(2, 3, title)
     for j, a in enumerate(AXES):

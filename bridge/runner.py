@@ -12,6 +12,10 @@ streamed to disk; the true disturbance delta of each channel is computed here
 (the runner is the only place that knows both the plant and the nominal
 model) and logged next to the estimator's xi_2. A run that raises or is
 interrupted still closes its log and writes a summary that says so.
+
+The log (``log.f64``, bridge.logging) is read back once, after the loop: the
+summary's metrics and the report's figures come from that one dict, which
+the RunResult carries on (``compare``, ``replicate``).
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ from sim.sensors import SensorSuite
 from sim.simulator import Simulator
 from sim.wind import make_wind
 
-from .logging import LogWriter, read_log, standard_columns
+from .logging import LOG_FILE, LogWriter, read_log, standard_columns
 from .metrics import compute_metrics, evaluate_expectations, raw_target_series
 from .scenario import Scenario
 
@@ -88,6 +92,7 @@ class RunResult:
     out_dir: Path
     summary: dict[str, Any]
     exit_code: int
+    log: dict[str, np.ndarray] | None = None  # the run's log as read once for the summary (read_log)
 
 
 class Progress:
@@ -156,8 +161,12 @@ def default_out_dir(scenario: Scenario, controller: str) -> Path:
 
 
 def run_inprocess(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, *,
-                  progress: bool | None = None, write_report: bool = True) -> RunResult:
-    """Fly a scenario closed loop in this process; writes log.csv, summary.json, plots, report.md."""
+                  progress: bool | None = None, write_report: bool = True, figures: bool = True) -> RunResult:
+    """Fly a scenario closed loop in this process; writes log.f64, summary.json, report.md and its figures.
+
+    ``write_report=False``: no report and no figures (campaigns, benchmarks); ``figures=False``: the
+    report without its PNGs (``quadlink run --no-figures``).
+    """
     ctrl_name = scenario.controller.name
     out = Path(out_dir) if out_dir is not None else default_out_dir(scenario, ctrl_name)
     out.mkdir(parents=True, exist_ok=True)
@@ -177,7 +186,7 @@ def run_inprocess(scenario: Scenario, out_dir: str | os.PathLike[str] | None = N
     delta_cols = [f"delta_{c}" for c in CHANNELS] if (xi2_idx and model_idx) else []
     columns = list(standard_columns(n)) + [f"ctl_{c}" if c in standard_columns(n) else c for c in tel_names]
     columns += delta_cols + motor_cols
-    log_path = out / "log.csv"
+    log_path = out / LOG_FILE
     log = LogWriter(log_path, columns)
     # The truth carries the wind and drag held over the physics step that ended
     # at t; the t = 0 row has no such step (reset leaves them at 0), so it takes
@@ -262,13 +271,14 @@ def run_inprocess(scenario: Scenario, out_dir: str | os.PathLike[str] | None = N
         log.close()
         bar.close()
     wall_s = time.perf_counter() - wall0
-    summary = summarize(scenario, out, status, error, wall_s, sim.t_us * 1e-6, tr.crash_reason)
+    data = read_log(log_path)  # once: the summary and the report share it
+    summary = summarize(scenario, out, status, error, wall_s, sim.t_us * 1e-6, tr.crash_reason, log=data)
     code = summary["exit_code"]
     if write_report:
-        _write_report(out, summary)
+        _write_report(out, summary, data, figures=figures)
     if error and status == "failed":
         summary["traceback_hint"] = "see summary.json 'error'"
-    return RunResult(out, summary, code)
+    return RunResult(out, summary, code, data)
 
 
 def _fill_row(row: np.ndarray, t_s: float, tr, ref: FlatReference, cmd, tel: np.ndarray, n: int) -> None:
@@ -307,8 +317,12 @@ def _fill_row(row: np.ndarray, t_s: float, tr, ref: FlatReference, cmd, tel: np.
 
 
 def summarize(scenario: Scenario, out: Path, status: str, error: str, wall_s: float, sim_s: float,
-              crash_reason: str, extra: dict[str, Any] | None = None) -> dict[str, Any]:
-    log = read_log(out / "log.csv")
+              crash_reason: str, extra: dict[str, Any] | None = None, *,
+              log: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
+    """Metrics and expectations of a run; writes ``out/summary.json``. ``log``: the run's log already read
+    (``read_log(out / LOG_FILE)`` otherwise)."""
+    if log is None:
+        log = read_log(out / LOG_FILE)
     t_log = log.get("t_s")
     raw = raw_target_series(scenario.reference, t_log) if t_log is not None else None
     metrics = compute_metrics(log, raw_target_m=raw)
@@ -333,7 +347,7 @@ def summarize(scenario: Scenario, out: Path, status: str, error: str, wall_s: fl
         "expect": results,
         "pass": passed,
         "exit_code": exit_code,
-        "log": "log.csv",
+        "log": LOG_FILE,
     }
     if extra:
         summary.update(extra)
@@ -341,12 +355,19 @@ def summarize(scenario: Scenario, out: Path, status: str, error: str, wall_s: fl
     return summary
 
 
-def _write_report(out: Path, summary: dict[str, Any]) -> None:
+def _write_report(out: Path, summary: dict[str, Any], log: dict[str, np.ndarray] | None = None, *,
+                  figures: bool = True, run_logs: dict[str, Any] | None = None) -> None:
+    """report.md (and, with ``figures``, its PNGs) from the run's log (read here only when not given).
+
+    ``run_logs``: the MAVLink run's other logs already read (``offboard``, ``sim_truth``), for the report's
+    estimate-vs-truth section.
+    """
     from .report import write_plots, write_report
 
-    log = read_log(out / "log.csv")
-    figures = write_plots(log, out, [c for c in log if c not in standard_columns()])
-    write_report(out, summary, figures)
+    if log is None:
+        log = read_log(out / LOG_FILE)
+    drawn = write_plots(log, out, [c for c in log if c not in standard_columns()]) if figures else []
+    write_report(out, summary, drawn, log=log, draw=figures, run_logs=run_logs)
 
 
 def _json_safe(value: Any) -> Any:

@@ -1,4 +1,4 @@
-"""The simulator's ground truth as a streamed CSV, for runs where the controller is another process.
+"""The simulator's ground truth as a binary log (bridge.logging), for runs where the controller is another process.
 
 In ``--mode mock`` the simulator, the autopilot and the companion are three
 processes; the simulator writes what only it knows (the true state, motors,

@@ -10,7 +10,6 @@ QUADLINK_NO_JIT=1 is the one switch between them.
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import os
@@ -169,9 +168,10 @@ def test_simulator_esc_ticks_match_with_and_without_the_compiled_kernels():
 
 
 def read_numbers(path: Path) -> np.ndarray:
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
-    return np.array([[float(x) for x in r] for r in rows[1:]])
+    from bridge.logging import read_log
+
+    log = read_log(path)
+    return np.column_stack(list(log.values()))
 
 
 def test_closed_loop_log_is_the_same_with_and_without_jit(tmp_path, monkeypatch):
@@ -181,11 +181,11 @@ def test_closed_loop_log_is_the_same_with_and_without_jit(tmp_path, monkeypatch)
         assert build_simulator(sc).esc_law.compiled is flag
         r = run_inprocess(sc, tmp_path / str(flag), progress=False, write_report=False)
         assert r.summary["status"] == "completed"
-    jit, py = read_numbers(tmp_path / "True" / "log.csv"), read_numbers(tmp_path / "False" / "log.csv")
+    jit, py = read_numbers(tmp_path / "True" / "log.f64"), read_numbers(tmp_path / "False" / "log.f64")
     assert jit.shape == py.shape and jit.shape[0] == 501
     np.testing.assert_allclose(jit, py, rtol=1e-9, atol=1e-12, equal_nan=True)
     # measured: byte-identical
-    assert (tmp_path / "True" / "log.csv").read_bytes() == (tmp_path / "False" / "log.csv").read_bytes()
+    assert (tmp_path / "True" / "log.f64").read_bytes() == (tmp_path / "False" / "log.f64").read_bytes()
 
 
 def test_quadlink_no_jit_selects_python_everywhere_and_never_imports_numba():

@@ -371,12 +371,11 @@ def _alive_with(marker: str) -> list[tuple[int, str]]:
 def _kill_when_flying(out: Path, program: str, flight_s: float, rate_hz: float, deadline_s: float) -> dict:
     """Wait for ``flight_s`` of logged flight, then kill -9 the run's ``program``; what was killed."""
     t_end = time.monotonic() + deadline_s
-    log = out / "offboard.csv"
+    from bridge.logging import log_row_count
+
+    log = out / "offboard.f64"
     while time.monotonic() < t_end:
-        try:
-            rows = max(sum(1 for _ in open(log, "rb")) - 1, 0)
-        except OSError:
-            rows = 0
+        rows = log_row_count(log)  # whole rows in the companion's binary log so far (0 before it exists)
         if rows >= flight_s * rate_hz:
             break
         time.sleep(0.05)
@@ -483,7 +482,7 @@ def test_target_4_kill_9_of_a_program_stops_the_others_and_the_summary_says_who_
     assert s["status"] == "failed" and program in s["error"] and "SIGKILL" in s["error"]
     assert died["vehicle_time_s"] is not None and died["vehicle_time_s"] > 1.5  # in the flight (take-off ~1.4 s)
     assert _alive_with(str(res.out_dir)) == []
-    assert (res.out_dir / "summary.json").exists() and (res.out_dir / "log.csv").exists()
+    assert (res.out_dir / "summary.json").exists() and (res.out_dir / "log.f64").exists()
     if program == "offboard":
         # the companion's death leaves the vehicle to the autopilot's failsafe, which lands it
         assert s["flight_end"] == "landed_by_failsafe" and s["flight"]["landing_wait"]["safe"]

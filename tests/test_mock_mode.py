@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bridge.logging import read_log
+from bridge.logging import log_row_count, read_log
 from bridge.mock_run import run_mock
 from bridge.runner import run_inprocess
 from bridge.scenario import load_scenario
@@ -88,7 +88,7 @@ def test_the_mock_run_completes_and_passes_the_scenarios_expectations(runs):
 
 def test_the_mock_run_agrees_with_the_inprocess_run(runs):
     """RMS position error within 20 % and final error within 5 mm of the in-process run (issue 4)."""
-    mock, inproc = read_log(runs["mock"].out_dir / "log.csv"), read_log(runs["inprocess"].out_dir / "log.csv")
+    mock, inproc = read_log(runs["mock"].out_dir / "log.f64"), read_log(runs["inprocess"].out_dir / "log.f64")
     # the same time grid: t = 0 .. duration at the controller rate, both ends included
     assert len(mock["t_s"]) == len(inproc["t_s"]) == 3001
     assert np.allclose(mock["t_s"], inproc["t_s"], atol=1e-9)
@@ -99,7 +99,7 @@ def test_the_mock_run_agrees_with_the_inprocess_run(runs):
     assert runs["mock"].summary["rms_position_error_m"] == pytest.approx(rms_m, rel=1e-6)
     # the reference and the gust start at the take-off in both runs: the same reference and wind samples
     for c in ("x_ref_m", "y_ref_m", "z_ref_m"):
-        assert np.allclose(mock[c], inproc[c], atol=1e-6), c  # the companion log keeps 9 digits
+        assert np.allclose(mock[c], inproc[c], atol=1e-9), c  # the same reference at the same times
     assert np.array_equal(mock["wind_vx_m_s"], inproc["wind_vx_m_s"])
     assert np.array_equal(mock["wind_vy_m_s"], inproc["wind_vy_m_s"])
     # same flight: within 2 cm everywhere (the take-off transient, where the missing "pitot" input shows)
@@ -111,8 +111,8 @@ def test_the_mock_run_agrees_with_the_inprocess_run(runs):
 def test_two_mock_runs_write_byte_identical_logs(runs):
     """Lockstep through simulator, autopilot and companion: wall-clock timing never enters the flight."""
     a, b = runs["mock"].out_dir, runs["mock2"].out_dir
-    assert (a / "log.csv").read_bytes() == (b / "log.csv").read_bytes()
-    assert (a / "offboard.csv").read_bytes() == (b / "offboard.csv").read_bytes()
+    for name in ("log.f64", "offboard.f64", "log.columns.json", "offboard.columns.json"):
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
     assert runs["mock"].summary["final_position_error_m"] == runs["mock2"].summary["final_position_error_m"]
 
 
@@ -167,17 +167,17 @@ def test_a_shifted_autopilot_clock_joins_to_the_same_log(runs, tmp_path):
     from bridge.mock_run import _join_logs
 
     src, shift = runs["mock"].out_dir, 1_600_000_000
-    truth, comp = read_log(src / "sim_truth.csv"), read_log(src / "offboard.csv")
+    truth, comp = read_log(src / "sim_truth.f64"), read_log(src / "offboard.f64")
     assert np.nanmax(np.abs(truth["autopilot_clock_offset_us"])) == 0  # lockstep: the same clock
     truth["autopilot_clock_offset_us"] = np.full_like(truth["time_usec"], shift)
     comp["time_usec"] = comp["time_usec"] + shift
-    for name, data in (("sim_truth.csv", truth), ("offboard.csv", comp)):
+    for name, data in (("sim_truth.f64", truth), ("offboard.f64", comp)):
         w = LogWriter(tmp_path / name, list(data))
         for row in np.column_stack(list(data.values())):
             w.write_row(row)
         w.close()
     _join_logs(runs["scenario"], tmp_path, 1000.0)
-    a, b = read_log(src / "log.csv"), read_log(tmp_path / "log.csv")
+    a, b = read_log(src / "log.f64"), read_log(tmp_path / "log.f64")
     assert len(a["t_s"]) == len(b["t_s"]) > 0
     for k in ("x_m", "ex_m", "ey_m", "ez_m", "phi_rad", "omega_1_rad_s"):
         assert np.array_equal(a[k], b[k], equal_nan=True), k
@@ -195,10 +195,9 @@ def test_a_signal_to_quadlink_run_stops_every_child_and_leaves_a_summary(tmp_pat
                           "--no-progress"], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
         t_end = time.monotonic() + 60
-        while time.monotonic() < t_end and not ((out / "offboard.csv").exists()
-                                                and (out / "offboard.csv").stat().st_size > 2000):
+        while time.monotonic() < t_end and log_row_count(out / "offboard.f64") < 64:
             time.sleep(0.1)
-        assert (out / "offboard.csv").exists(), "the run never started flying"
+        assert log_row_count(out / "offboard.f64") >= 64, "the run never started flying"
         p.send_signal(getattr(signal, sig))
         code = p.wait(timeout=20)
     finally:
@@ -208,7 +207,7 @@ def test_a_signal_to_quadlink_run_stops_every_child_and_leaves_a_summary(tmp_pat
     assert code == 130
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "interrupted" and sig in summary["error"]
-    assert (out / "log.csv").exists()
+    assert (out / "log.f64").exists()
     deadline = time.monotonic() + 2.0
     while _alive_with(str(out)) and time.monotonic() < deadline:
         time.sleep(0.05)

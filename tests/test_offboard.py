@@ -518,8 +518,11 @@ def _free_port(kind) -> int:
         return s.getsockname()[1]
 
 
-def _run_programs(tmp, tag: str, start_delay_s: float) -> tuple[int, bytes, str]:
-    """``quadlink sim | autopilot | offboard`` as three processes; (offboard exit code, its log, its output)."""
+def _run_programs(tmp, tag: str, start_delay_s: float) -> tuple[int, bytes, str, int]:
+    """``quadlink sim | autopilot | offboard`` as three processes; (offboard exit code, its binary log's bytes,
+    its output, the log's rows)."""
+    from bridge.logging import log_row_count
+
     import os
     import signal
     import socket
@@ -540,7 +543,7 @@ def _run_programs(tmp, tag: str, start_delay_s: float) -> tuple[int, bytes, str]
                                      f"udp://127.0.0.1:{api}", "--mavlink-port", "0", "--scenario", scen, *short,
                                      "--param", "COM_DISARM_LAND=1.0", "--wait-companion", "10", "--quiet"],
                               cwd=root, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
-    log = Path(tmp) / f"offboard-{tag}.csv"
+    log = Path(tmp) / f"offboard-{tag}.f64"
     try:
         time.sleep(start_delay_s)
         off = subprocess.run(cli + ["offboard", scen, "--connect", f"udp://127.0.0.1:{api}", *short,
@@ -556,16 +559,16 @@ def _run_programs(tmp, tag: str, start_delay_s: float) -> tuple[int, bytes, str]
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait(timeout=5)
-    return off.returncode, log.read_bytes() if log.exists() else b"", off.stderr
+    return off.returncode, log.read_bytes() if log.exists() else b"", off.stderr, log_row_count(log)
 
 
 def test_three_processes_on_loopback_fly_the_same_flight_whatever_the_start_timing(tmp_path):
     """``--wait-companion``: the simulator does not run ahead of a late companion; logs are byte-identical."""
-    rc1, log1, err1 = _run_programs(tmp_path, "a", 0.2)  # the companion starts early ...
-    rc2, log2, err2 = _run_programs(tmp_path, "b", 1.2)  # ... or well after
+    rc1, log1, err1, rows1 = _run_programs(tmp_path, "a", 0.2)  # the companion starts early ...
+    rc2, log2, err2, _ = _run_programs(tmp_path, "b", 1.2)  # ... or well after
     assert rc1 == 0 and "landed and disarmed" in err1, err1
     assert rc2 == 0, err2
-    assert len(log1.splitlines()) == 1 + 251  # header + 0 .. 1 s inclusive at 250 Hz
+    assert rows1 == 251  # 0 .. 1 s inclusive at 250 Hz
     assert log1 == log2
 
 

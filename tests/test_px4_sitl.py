@@ -126,7 +126,7 @@ def test_px4s_own_takeoff_on_quadlinks_simulator_climbs_to_2_5_m_and_holds(tmp_p
 
     px4 = Px4Process(LAUNCHER, tmp_path, instance=6 if version == "v1.13" else 8, version=version)
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    truth = tmp_path / "truth.csv"
+    truth = tmp_path / "truth.f64"
     sim = subprocess.Popen([sys.executable, "-m", "bridge.cli", "sim", "scenarios/hover.yaml", "--hil",
                             f"tcp://127.0.0.1:{px4.ports.hil_tcp}", "--speed", "0", "--step-us", "4000",
                             "--log", str(truth), "--set", "wind.model=none"],

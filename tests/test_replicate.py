@@ -154,6 +154,6 @@ def test_the_papers_law_with_the_ground_hold_takes_off_without_hopping(tmp_path)
     assert sc.controller.outer.ground_hold and sc.controller.outer.large_signal.governor_rate_rad_s == 0.0
     res = run_inprocess(sc, tmp_path, progress=False, write_report=False)
     assert res.summary["status"] == "completed" and res.summary["peak_tilt_deg"] < 10.0
-    landed = read_log(tmp_path / "log.csv")["landed"] > 0.5
+    landed = read_log(tmp_path / "log.f64")["landed"] > 0.5
     lift_offs = int(np.count_nonzero(landed[:-1] & ~landed[1:]))
     assert lift_offs <= 2, lift_offs  # measured: 1 (before the fix: 6 within 0.1 s)

@@ -95,13 +95,13 @@ def test_metrics_that_cannot_be_computed_read_n_a_not_a_number(tmp_path):
 
 
 def test_missing_estimator_columns_skip_figures_and_the_report_says_so(tmp_path):
-    # e.g. the PX4 PID baseline: no estimators, no e2; the log goes through the CSV on disk
+    # e.g. the PX4 PID baseline: no estimators, no e2; the log goes through the binary log on disk
     log = synthetic_log(n=200, telemetry=("xi1_x",))
     cols = list(log)
-    with LogWriter(tmp_path / "log.csv", cols) as w:
+    with LogWriter(tmp_path / "log.f64", cols) as w:
         for row in np.column_stack([log[c] for c in cols]):
             w.write_row(row)
-    back = read_log(tmp_path / "log.csv")
+    back = read_log(tmp_path / "log.f64")
     wanted = ("fig06_position", "fig07_velocity", "fig09_rates", "fig12_estimators", "fig12b_estimators_attitude",
               "fig13_motor_speed_estimators", "fig14_current_estimators")
     figs = write_plots(back, tmp_path, ("xi1_x",), only=wanted)
@@ -193,7 +193,7 @@ def _truth_xyz(t_us: np.ndarray) -> np.ndarray:
     return np.column_stack([np.sin(3.0 * t), 0.5 * np.cos(2.0 * t), 1.0 - np.exp(-t)])  # ~m/s: a bad join shows
 
 
-def _write_csv(path: Path, cols: dict[str, np.ndarray]) -> None:
+def _write_log(path: Path, cols: dict[str, np.ndarray]) -> None:
     names = list(cols)
     with LogWriter(path, names) as w:
         for row in np.column_stack([cols[c] for c in names]):
@@ -217,19 +217,19 @@ def _ulog_bytes(t_us: np.ndarray, ned: np.ndarray) -> bytes:
 
 
 def fake_mavlink_run(out: Path, *, ulg: bytes | None = None, n: int = 500) -> dict:
-    """A run directory as ``--mode px4`` leaves it (log.csv, offboard.csv, sim_truth.csv), no PX4 needed."""
+    """A run directory as ``--mode px4`` leaves it (log.f64, offboard.f64, sim_truth.f64), no PX4 needed."""
     t_sim = (np.arange(2 * n + 100) + 1) * STEP_US  # the simulator's HIL steps
     truth = _truth_xyz(t_sim)
     off = np.full(t_sim.size, float(OFFSET_US))
     off[:5] = np.nan  # before the first actuator message the offset is unknown
-    _write_csv(out / "sim_truth.csv", {"time_usec": t_sim.astype(float), "x_m": truth[:, 0], "y_m": truth[:, 1],
+    _write_log(out / "sim_truth.f64", {"time_usec": t_sim.astype(float), "x_m": truth[:, 0], "y_m": truth[:, 1],
                                        "z_m": truth[:, 2], "autopilot_clock_offset_us": off})
     k = np.arange(n) * 2 + 50  # the companion at half the HIL rate, from step 50 on
     t_comp = t_sim[k] + OFFSET_US  # its time_usec: PX4's clock
     est = truth[k] + np.array(EST_BIAS)
-    _write_csv(out / "offboard.csv", {"t_s": (t_comp - t_comp[0]) * 1e-6, "time_usec": t_comp.astype(float),
+    _write_log(out / "offboard.f64", {"t_s": (t_comp - t_comp[0]) * 1e-6, "time_usec": t_comp.astype(float),
                                       "x_m": est[:, 0], "y_m": est[:, 1], "z_m": est[:, 2]})
-    _write_csv(out / "log.csv", synthetic_log(n=n, telemetry=()))
+    _write_log(out / "log.f64", synthetic_log(n=n, telemetry=()))
     if ulg is not None:
         (out / "px4.ulg").write_bytes(ulg)
     return {"scenario": "paper_px4", "controller": "robust", "seed": 0, "mode": "px4", "status": "completed",
@@ -308,5 +308,53 @@ def test_a_px4_run_with_its_files_missing_says_what_was_not_drawn(tmp_path):
     text = write_report(tmp_path, {"scenario": "paper_px4", "mode": "px4", "px4": {"state_source": "ekf2"}},
                         []).read_text()
     assert "flew on **ekf2**" in text and "GPS/baro/mag" in text
-    assert "fig15_px4_position" in text and "log.csv absent" in text
-    assert "offboard.csv absent" in text and "px4.ulg: not in the run directory" in text
+    assert "fig15_px4_position" in text and "log.f64 absent" in text
+    assert "offboard.f64 absent" in text and "px4.ulg: not in the run directory" in text
+
+
+def test_without_figures_a_mavlink_report_keeps_its_estimate_error_and_draws_nothing(tmp_path):
+    summary = fake_mavlink_run(tmp_path, ulg=_valid_ulg(), n=200)
+    text = write_report(tmp_path, summary, [], draw=False).read_text()
+    assert not list(tmp_path.glob("*.png")) and ".png" not in text and "--no-figures" in text
+    assert _metric(text, "estimate_rms_error_z_m") == pytest.approx(EST_BIAS[2], rel=1e-3)
+
+
+def test_logs_already_read_are_used_instead_of_the_files(tmp_path):
+    summary = fake_mavlink_run(tmp_path, n=200)
+    logs = {"offboard": read_log(tmp_path / "offboard.f64"), "sim_truth": read_log(tmp_path / "sim_truth.f64")}
+    for name in ("offboard.f64", "sim_truth.f64"):
+        (tmp_path / name).unlink()  # gone from the disk: only the dicts can give the numbers
+    text = write_report(tmp_path, summary, [], run_logs=logs, log=read_log(tmp_path / "log.f64")).read_text()
+    assert _metric(text, "estimate_rms_error_x_m") == pytest.approx(abs(EST_BIAS[0]), rel=1e-3)
+    assert (tmp_path / "fig15_px4_position.png").exists()
+
+
+def test_figures_shared_out_over_forked_workers_are_the_same_pngs(tmp_path):
+    """In a fresh process (no other thread, so fork is safe): two workers draw what one process draws, byte for
+    byte, in FIGURES order, and a figure that fails in a worker says so in its result."""
+    import subprocess
+
+    code = f"""
+import sys; sys.path.insert(0, {str(Path(__file__).parent)!r})
+from pathlib import Path
+import bridge.report as rp
+from test_report import synthetic_log, OUTER_TEL, MOTOR_TEL
+log = synthetic_log(n=300)
+del log["wind_Fx_N"]  # fig04 cannot draw: its note must come back from the worker
+keys = ("fig04_wind", "fig06_position", "fig10_motor_speed", "fig12_estimators")
+calls = []
+real = rp._draw_forked
+rp._draw_forked = lambda *a: calls.append(a[-1]) or real(*a)
+one = rp.write_plots(log, Path({str(tmp_path)!r}) / "one", OUTER_TEL + MOTOR_TEL, only=keys, workers=1)
+two = rp.write_plots(log, Path({str(tmp_path)!r}) / "two", OUTER_TEL + MOTOR_TEL, only=keys, workers=2)
+assert calls == [2], calls  # the second call forked two workers, the first none
+assert one == two, (one, two)
+assert [f.key for f in two] == list(keys) and two[0].filename is None and two[0].note
+for f in one[1:]:
+    a = (Path({str(tmp_path)!r}) / "one" / f.filename).read_bytes()
+    assert a == (Path({str(tmp_path)!r}) / "two" / f.filename).read_bytes(), f.key
+print("ok", len(one))
+"""
+    r = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[1], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0 and "ok 4" in r.stdout, r.stdout + r.stderr

@@ -32,6 +32,7 @@ import json
 import socket
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -479,9 +480,10 @@ def test_after_the_autopilot_leaves_the_next_one_gets_the_vehicle_only_on_the_gr
     nxt = HilClient(transport.port)  # waits in the backlog while the vehicle is made safe
     try:
         times = nxt.steps(3, 0.0)
+        # read while the next one is still connected: its own disconnect (below) would count once more
+        st = replace(core.statistics)
     finally:
         nxt.close()
-    st = core.statistics
     print(f"\nHIL: left at z = {z_left:.2f} m; the next autopilot got the vehicle after {st.safing_steps} "
           f"safing steps ({st.safe_reason}) at t = {times[0] * 1e-6:.3f} s")
     assert z_left > 9.0
@@ -543,7 +545,7 @@ def test_quadlink_run_mock_passes_the_environment_key_to_the_children(tmp_path: 
     out = Path(result.out_dir)
     ap = json.loads((out / "autopilot_stats.json").read_text())["links"]["mavlink0"]
     comp = json.loads((out / "offboard_stats.json").read_text())["link"]
-    text = "".join(p.read_text(errors="replace") for p in out.iterdir() if p.is_file() and p.suffix != ".csv")
+    text = "".join(p.read_text(errors="replace") for p in out.iterdir() if p.is_file() and p.suffix != ".f64")
     print(f"\nmock run, signed: autopilot took {ap['signed_in']} signed frames, the companion {comp['signed_in']}")
     # flown and landed (a 0.5 s run is not judged by ci_smoke's 3 s expectations, so its exit code is not)
     assert result.summary["status"] == "completed" and not result.summary["crashed"]

@@ -1075,34 +1075,54 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timeout", type=float, default=None, metavar="S", help="give up after S wall seconds")
     p.add_argument("--gate", default=None, metavar="URL",
                    help="udp://127.0.0.1:PORT of the simulator's companion gate (quadlink sim --companion-gate)")
-    p.add_argument("--log", default=None, metavar="PATH", help="CSV of every control step (companion view)")
+    p.add_argument("--log", default=None, metavar="PATH",
+                   help="binary log of every control step (companion view): PATH (.f64) and its .columns.json "
+                        "(bridge.logging; CSV: quadlink export)")
     p.add_argument("--stats", default=None, metavar="PATH",
                    help="write the run's result, counters and MAVLink link statistics as JSON")
 
 
 def _open_log(path: str, controller: Any = None) -> tuple[Callable[[StepRecord], None], Callable[[], None]]:
     """The companion's step log: what it measured, asked and sent, and the controller's telemetry
-    (estimator states, tilt references, model accelerations) at that step, for the run's figures."""
-    f = open(path, "w", encoding="utf-8")
+    (estimator states, tilt references, model accelerations) at that step, for the run's figures.
+
+    A binary log (``bridge.logging.LogWriter``: float64 rows, exact; ``time_usec`` is exact in float64
+    up to 2**53 us), appended in blocks of 64 rows so that the run's parent sees it grow (progress)."""
+    from bridge.logging import LogWriter
+
     cols = ["t_s", "time_usec", "x_m", "y_m", "z_m", "x_ref_m", "y_ref_m", "z_ref_m", "vx_m_s", "vy_m_s", "vz_m_s",
             "phi_rad", "theta_rad", "psi_rad", "p_rad_s", "q_rad_s", "r_rad_s", "U1_N", "U2_N", "U3_N", "U4_N_m",
             "u_1", "u_2", "u_3", "u_4", "sp_0", "sp_1", "sp_2", "sp_3", "saturated",
             "vx_ref_m_s", "vy_ref_m_s", "vz_ref_m_s", "psi_ref_rad"]
     tel_names = tuple(controller.telemetry_names()) if hasattr(controller, "telemetry_names") else ()
     tel_keep = [i for i, n in enumerate(tel_names) if n not in cols]
-    f.write(",".join(cols + [tel_names[i] for i in tel_keep]) + "\n")
+    n_fixed = len(cols)
+    writer = LogWriter(path, cols + [tel_names[i] for i in tel_keep], buffer_rows=64)
+    row = np.zeros(len(writer.columns))
+    tel_idx = np.asarray(tel_keep, dtype=np.intp)
 
     def write(r: StepRecord) -> None:
         mm, ref, c = r.measurement, r.reference, r.command
-        vals = [r.t_s, r.time_usec, *mm.position_m, *ref.position_m, *mm.velocity_m_s, *mm.euler_rad,
-                *mm.body_rates_rad_s, *c.U, *list(c.u)[:4], *r.setpoint, int(bool(np.any(c.saturated))),
-                *ref.velocity_m_s, float(ref.yaw_rad)]
+        row[0] = r.t_s
+        row[1] = r.time_usec
+        row[2:5] = mm.position_m
+        row[5:8] = ref.position_m
+        row[8:11] = mm.velocity_m_s
+        row[11:14] = mm.euler_rad
+        row[14:17] = mm.body_rates_rad_s
+        row[17:21] = c.U
+        u = np.asarray(c.u, dtype=float)[:4]
+        row[21:25] = np.nan
+        row[21:21 + u.size] = u
+        row[25:29] = r.setpoint
+        row[29] = 1.0 if np.any(c.saturated) else 0.0
+        row[30:33] = ref.velocity_m_s
+        row[33] = ref.yaw_rad
         if tel_keep:
-            tel = controller.telemetry()
-            vals += [float(tel[i]) for i in tel_keep]
-        f.write(",".join(f"{v:.9g}" if isinstance(v, float) else str(v) for v in vals) + "\n")
+            row[n_fixed:] = np.asarray(controller.telemetry())[tel_idx]
+        writer.write_row(row)
 
-    return write, f.close
+    return write, writer.close
 
 
 def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = None) -> int:

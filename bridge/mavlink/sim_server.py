@@ -361,7 +361,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="override a scenario value (repeatable)")
     p.add_argument("--stats", default=None, metavar="PATH", help="write the run's link statistics as JSON")
     p.add_argument("--log", default=None, metavar="PATH",
-                   help="CSV of the ground truth after every HIL step (bridge.truthlog columns)")
+                   help="binary log of the ground truth after every HIL step (bridge.truthlog columns): PATH "
+                        "(.f64) and its .columns.json (bridge.logging; CSV: quadlink export)")
 
 
 def _build_simulator(scenario: Any) -> Any:
