@@ -722,23 +722,8 @@ def _one_line(s: str, limit: int = 160) -> str:
 
 
 def _fig15_px4_position(log: Mapping[str, np.ndarray], out: Path, tel: Sequence[str]) -> FigureResult:
-    key, title = "fig15_px4_position", "Fig. 15: position and tracking error through PX4 SITL (paper Fig. 15)"
-    need = [f"{a}_m" for a in AXES] + [f"{a}_ref_m" for a in AXES]
-    if not _has(log, "t_s", *need):
-        return FigureResult(key, title, None, "position/reference columns absent in the log")
-    t = _arr(log, "t_s")
-    fig, ax = _new_figure(2, 3, title)
-    for j, a in enumerate(AXES):  # paper Fig. 15: (a-c) x1, y1, z1 (black) and reference (red dash-dot); (d-f) e
-        p, r = _arr(log, f"{a}_m"), _arr(log, f"{a}_ref_m")
-        _plot(ax[0, j], t, p, MEAS, f"{a}1")
-        _plot(ax[0, j], t, r, REF, f"{a}1,ref")
-        _finish(ax[0, j], f"{a} [m]", legend=True)
-        ax[0, j].set_title(f"({'abc'[j]}) position {a}1")
-        e = _arr(log, f"e{a}_m") if _has(log, f"e{a}_m") else p - r
-        _plot(ax[1, j], t, e, MEAS)
-        _finish(ax[1, j], f"e_{a} [m]")
-        ax[1, j].set_title(f"({'def'[j]}) e_{a} = {a}1 - {a}1,ref")
-    return FigureResult(key, title, _save(fig, out, key))
+    """Paper Fig. 15 in a PX4 run's own report (draw_fig15, named for the run directory)."""
+    return draw_fig15(log, out, through="PX4 SITL (paper Fig. 15)", key="fig15_px4_position")
 
 
 def px4_log_error(cmp: EstimateComparison, ulog: Px4Ulog) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
