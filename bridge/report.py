@@ -235,11 +235,12 @@ def _fig05_trajectory(log: Mapping[str, np.ndarray], out: Path, tel: Sequence[st
     return FigureResult(key, title, _save(fig, out, key))
 
 
-def _fig06_position(log: Mapping[str, np.ndarray], out: Path, tel: Sequence[str]) -> FigureResult:
-    key, title = "fig06_position", "Fig. 6: position, reference and tracking error"
+def _position_figure(log: Mapping[str, np.ndarray], out: Path, key: str, title: str, missing: str,
+                     panel_titles: bool) -> FigureResult:
+    """(a-c) x, y, z against their references, (d-f) the tracking errors: paper Figs. 6 and 15."""
     need = [f"{a}_m" for a in AXES] + [f"{a}_ref_m" for a in AXES]
     if not _has(log, "t_s", *need):
-        return FigureResult(key, title, None, "position/reference columns absent")
+        return FigureResult(key, title, None, missing)
     t = _arr(log, "t_s")
     fig, ax = _new_figure(2, 3, title)
     for j, a in enumerate(AXES):
@@ -250,7 +251,15 @@ def _fig06_position(log: Mapping[str, np.ndarray], out: Path, tel: Sequence[str]
         e = _arr(log, f"e{a}_m") if _has(log, f"e{a}_m") else p - r
         _plot(ax[1, j], t, e, MEAS)
         _finish(ax[1, j], f"$e_{a}$ [m]")
+        if panel_titles:
+            ax[0, j].set_title(f"({'abc'[j]}) position {a}")
+            ax[1, j].set_title(f"({'def'[j]}) $e_{a} = {a}_1 - {a}_{{1,ref}}$")
     return FigureResult(key, title, _save(fig, out, key))
+
+
+def _fig06_position(log: Mapping[str, np.ndarray], out: Path, tel: Sequence[str]) -> FigureResult:
+    return _position_figure(log, out, "fig06_position", "Fig. 6: position, reference and tracking error",
+                            "position/reference columns absent", panel_titles=False)
 
 
 def _fig07_velocity(log: Mapping[str, np.ndarray], out: Path, tel: Sequence[str]) -> FigureResult:
@@ -1225,23 +1234,8 @@ def draw_fig15(log: Mapping[str, np.ndarray], out_dir: str | os.PathLike[str], *
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    title = f"Fig. 15: position and tracking error through {through}"
-    need = [f"{a}_m" for a in AXES] + [f"{a}_ref_m" for a in AXES]
-    if not _has(log, "t_s", *need):
-        return FigureResult(key, title, None, "position/reference columns absent in the log")
-    t = _arr(log, "t_s")
-    fig, ax = _new_figure(2, 3, title)
-    for j, a in enumerate(AXES):
-        p, r = _arr(log, f"{a}_m"), _arr(log, f"{a}_ref_m")
-        _plot(ax[0, j], t, p, MEAS, f"${a}_1$")
-        _plot(ax[0, j], t, r, REF, f"${a}_{{1,ref}}$")
-        _finish(ax[0, j], f"{a} [m]", legend=True)
-        ax[0, j].set_title(f"({'abc'[j]}) position {a}")
-        e = _arr(log, f"e{a}_m") if _has(log, f"e{a}_m") else p - r
-        _plot(ax[1, j], t, e, MEAS)
-        _finish(ax[1, j], f"$e_{a}$ [m]")
-        ax[1, j].set_title(f"({'def'[j]}) $e_{a} = {a}_1 - {a}_{{1,ref}}$")
-    return FigureResult(key, title, _save(fig, out, key))
+    return _position_figure(log, out, key, f"Fig. 15: position and tracking error through {through}",
+                            "position/reference columns absent in the log", panel_titles=True)
 
 
 def draw_raw_target_error(log: Mapping[str, np.ndarray], raw_target_m: np.ndarray,

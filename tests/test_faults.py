@@ -31,6 +31,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
+from _procs import alive_with
 
 from bridge.faults import (
     REORDER_HOLD_US, FaultsConfig, LinkFaultConfig, LinkFaults, MavlinkFramer, frame_message_id, vehicle_time_us,
@@ -353,19 +354,7 @@ def test_the_tcp_proxy_without_faults_carries_both_streams_byte_for_byte(tmp_pat
 
 
 # ----------------------------------------------------------------------------- the targets (mock runs)
-def _alive_with(marker: str) -> list[tuple[int, str]]:
-    found = []
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit():
-            continue
-        try:
-            cmd = (Path("/proc") / pid / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-            stat = (Path("/proc") / pid / "stat").read_text()
-        except OSError:
-            continue
-        if marker in cmd and ") Z " not in stat:
-            found.append((int(pid), cmd))
-    return found
+_alive_with = alive_with
 
 
 def _kill_when_flying(out: Path, program: str, flight_s: float, rate_hz: float, deadline_s: float) -> dict:

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _procs import alive_with
 
 from bridge.logging import log_row_count, read_log
 from bridge.mock_run import run_mock
@@ -41,20 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SCENARIO = ROOT / "scenarios" / "ci_smoke.yaml"
 
 
-def _alive_with(marker: str) -> list[str]:
-    """Command lines of running processes that mention ``marker`` (a run's own output directory)."""
-    found = []
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit():
-            continue
-        try:
-            cmd = (Path("/proc") / pid / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
-            stat = (Path("/proc") / pid / "stat").read_text()
-        except OSError:
-            continue
-        if marker in cmd and ") Z " not in stat:  # a zombie has already exited
-            found.append(cmd)
-    return found
+_alive_with = alive_with
 
 
 @pytest.fixture(scope="module")
