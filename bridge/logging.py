@@ -151,6 +151,20 @@ class LogWriter:
         if self._n == self._buf.shape[0]:
             self._write_block()
 
+    def write_rows(self, block: np.ndarray) -> None:
+        """Append a block of rows (shape (k, len(columns))) after the buffered ones, straight to the file."""
+        if self._file is None:
+            raise ValueError(f"LogWriter: write_rows on a closed log ({self.path})")
+        block = np.ascontiguousarray(block, dtype=DTYPE)
+        if block.ndim != 2 or block.shape[1] != len(self.columns):
+            raise ValueError(f"LogWriter: expected rows of {len(self.columns)} columns, got shape {block.shape}")
+        self._write_block()
+        view = memoryview(block).cast("B")
+        done = 0
+        while done < len(view):
+            done += self._file.write(view[done:])
+        self._rows_written += block.shape[0]
+
     def _write_block(self) -> None:
         n, f = self._n, self._file
         if n == 0 or f is None:
