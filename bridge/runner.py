@@ -161,11 +161,14 @@ def default_out_dir(scenario: Scenario, controller: str) -> Path:
 
 
 def run_inprocess(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, *,
-                  progress: bool | None = None, write_report: bool = True, figures: bool = True) -> RunResult:
+                  progress: bool | None = None, write_report: bool = True, figures: bool = True,
+                  compiled: bool | None = None) -> RunResult:
     """Fly a scenario closed loop in this process; writes log.f64, summary.json, report.md and its figures.
 
     ``write_report=False``: no report and no figures (campaigns, benchmarks); ``figures=False``: the
-    report without its PNGs (``quadlink run --no-figures``).
+    report without its PNGs (``quadlink run --no-figures``). ``compiled``: fly the compiled loop
+    (bridge.compiled_loop, True), the Python objects step by step (False), or the compiled loop where
+    it covers the scenario and numba is on (None); the summary's ``loop`` says which flew.
     """
     ctrl_name = scenario.controller.name
     out = Path(out_dir) if out_dir is not None else default_out_dir(scenario, ctrl_name)
@@ -210,8 +213,23 @@ def run_inprocess(scenario: Scenario, out_dir: str | os.PathLike[str] | None = N
     prev_v = np.zeros(6)
     status, error = "completed", ""
     bar = Progress(scenario.duration_s, f"{scenario.name}/{ctrl_name}", progress)
+    fast, loop_note = None, "python"
+    if compiled is not False:
+        try:
+            from .compiled_loop import CompiledLoop
+
+            fast = CompiledLoop(scenario, sim, controller, reference, columns, n_std, bool(delta_cols), model_idx)
+            loop_note = "compiled"
+        except NotImplementedError as exc:
+            if compiled:
+                log.close()
+                raise
+            loop_note = f"python (compiled loop unavailable: {exc})"
     wall0 = time.perf_counter()
     try:
+        if fast is not None:
+            fast.run(log, bar)
+            n_steps = -1  # the compiled loop has flown the run: skip the Python one
         for k in range(n_steps + 1):
             t_s = sim.t_us * 1e-6
             meas.position_m[:] = tr.position_m
@@ -260,19 +278,26 @@ def run_inprocess(scenario: Scenario, out_dir: str | os.PathLike[str] | None = N
                     sim.advance(period_us - phys_us)
             else:
                 sim.advance(period_us)
+            sim.sensor_samples()  # nothing in process reads them: drop them, or they pile up over the flight
             bar.update(sim.t_us * 1e-6)
     except KeyboardInterrupt:
         status, error = "interrupted", "interrupted by the user (Ctrl-C)"
     except Exception as exc:  # the run failed: keep what was logged and say why
         status, error = "failed", f"{type(exc).__name__}: {exc}"
     finally:
+        if fast is not None:
+            if fast.status != "running":
+                status = fast.status
+            have_pending, pending = fast.has_pending, fast.pending_row
         if have_pending:
             log.write_row(pending)
         log.close()
         bar.close()
     wall_s = time.perf_counter() - wall0
     data = read_log(log_path)  # once: the summary and the report share it
-    summary = summarize(scenario, out, status, error, wall_s, sim.t_us * 1e-6, tr.crash_reason, log=data)
+    t_end_s, crash_reason = (fast.t_us * 1e-6, fast.crash_reason) if fast is not None else (sim.t_us * 1e-6,
+                                                                                            tr.crash_reason)
+    summary = summarize(scenario, out, status, error, wall_s, t_end_s, crash_reason, {"loop": loop_note}, log=data)
     code = summary["exit_code"]
     if write_report:
         _write_report(out, summary, data, figures=figures)

@@ -11,6 +11,8 @@ CMD (cmd_size(n)): ActuatorCommand (saturated as 0.0 / 1.0).
 
 from __future__ import annotations
 
+from sim.jit import kernel
+
 # FrameMeasurement
 M_POS = 0  # position_m (3)
 M_VEL = 3  # velocity_m_s (3)
@@ -35,22 +37,27 @@ R_YAW_ACC = 14
 REF_SIZE = 15
 
 
-# ActuatorCommand: u (n) | U (4) | rotor_speed_ref_rad_s (n) | saturated (n)
-def cmd_u(n: int) -> int:
+# ActuatorCommand: u (n) | U (4) | rotor_speed_ref_rad_s (n) | saturated (n); offsets callable in kernels too
+@kernel
+def cmd_u(n):
     return 0
 
 
-def cmd_U(n: int) -> int:
+@kernel
+def cmd_U(n):
     return n
 
 
-def cmd_omega_ref(n: int) -> int:
+@kernel
+def cmd_omega_ref(n):
     return n + 4
 
 
-def cmd_saturated(n: int) -> int:
+@kernel
+def cmd_saturated(n):
     return 2 * n + 4
 
 
-def cmd_size(n: int) -> int:
+@kernel
+def cmd_size(n):
     return 3 * n + 4

@@ -25,6 +25,7 @@ access, and the same code compiles unchanged under numba if needed.
 
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 STATE_SIZE = 13
@@ -84,7 +85,7 @@ def rigid_body_rk4(
     k4 = rigid_body_derivative([xi + dt * ki for xi, ki in zip(x, k3)], *args)
     d6 = dt / 6.0
     y = [xi + d6 * (a1 + 2.0 * (a2 + a3) + a4) for xi, a1, a2, a3, a4 in zip(x, k1, k2, k3, k4)]
-    n = (y[6] * y[6] + y[7] * y[7] + y[8] * y[8] + y[9] * y[9]) ** 0.5
+    n = math.sqrt(y[6] * y[6] + y[7] * y[7] + y[8] * y[8] + y[9] * y[9])  # correctly rounded (x ** 0.5 is libm pow)
     y[6] /= n
     y[7] /= n
     y[8] /= n

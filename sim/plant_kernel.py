@@ -133,7 +133,7 @@ def rigid_body_rk4(x, dt, T, tx, ty, tz, fx, fy, fz, h_rotor, mass, Ixx, Iyy, Iz
     d6 = dt / 6.0
     for j in range(13):
         y[j] = x[j] + d6 * (k1[j] + 2.0 * (k2[j] + k3[j]) + k4[j])
-    n = (y[6] * y[6] + y[7] * y[7] + y[8] * y[8] + y[9] * y[9]) ** 0.5
+    n = math.sqrt(y[6] * y[6] + y[7] * y[7] + y[8] * y[8] + y[9] * y[9])
     y[6] /= n
     y[7] /= n
     y[8] /= n
