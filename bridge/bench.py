@@ -528,7 +528,11 @@ def step_costs(sc: Any, quick: bool) -> dict[str, float]:
 
 # ----------------------------------------------------------------------------- the runs
 def inprocess_runs(sc: Any, seconds: float, quick: bool) -> dict[str, Any]:
-    """Real-time factors of the in-process closed loop (loop only, no report)."""
+    """Real-time factors of the in-process closed loop (loop only, no report): compiled and Python objects.
+
+    The compiled loop (bridge.compiled_loop) is timed on the whole flight; the Python objects' loop on
+    a shorter one (it is ~40x slower), both in this run, so the ratio holds on a noisy machine.
+    """
     from dataclasses import replace
 
     import controllers.motor_loop as motor_loop
@@ -536,21 +540,27 @@ def inprocess_runs(sc: Any, seconds: float, quick: bool) -> dict[str, Any]:
     from .runner import run_inprocess, with_controller
 
     run = replace(sc, duration_s=seconds)
+    py_run = replace(sc, duration_s=min(seconds, 1.0 if quick else 4.0))
     res: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as d:
+        run_inprocess(replace(sc, duration_s=0.1), f"{d}/warm", progress=False, write_report=False)  # kernels loaded
         r = run_inprocess(run, f"{d}/robust", progress=False, write_report=False)
         s = r.summary
         res.update(real_time_factor=s["real_time_factor"], sim_s=s["duration_s"], loop_wall_s=s["wall_s"],
-                   status=s["status"], controller=s["controller"], final_position_error_m=s.get("final_position_error_m"))
-        if not quick:  # the same flight with the Python ESC and with px4_pid: like compared with like
-            jit_default, motor_loop.JIT_ENABLED = motor_loop.JIT_ENABLED, False  # as QUADLINK_NO_JIT=1
+                   loop=s.get("loop"), status=s["status"], controller=s["controller"],
+                   final_position_error_m=s.get("final_position_error_m"))
+        r1 = run_inprocess(py_run, f"{d}/objects", progress=False, write_report=False, compiled=False)
+        res["real_time_factor_python_loop"] = r1.summary["real_time_factor"]
+        res["python_loop_sim_s"] = r1.summary["duration_s"]
+        r2 = run_inprocess(with_controller(run, "px4_pid"), f"{d}/px4_pid", progress=False, write_report=False)
+        res["real_time_factor_px4_pid"] = r2.summary["real_time_factor"]
+        if not quick:  # the objects' loop with the Python ESC too: the QUADLINK_NO_JIT=1 path
+            jit_default, motor_loop.JIT_ENABLED = motor_loop.JIT_ENABLED, False
             try:
-                r0 = run_inprocess(run, f"{d}/python", progress=False, write_report=False)
+                r0 = run_inprocess(py_run, f"{d}/python", progress=False, write_report=False, compiled=False)
             finally:
                 motor_loop.JIT_ENABLED = jit_default
             res["real_time_factor_python_esc"] = r0.summary["real_time_factor"]
-            r2 = run_inprocess(with_controller(run, "px4_pid"), f"{d}/px4_pid", progress=False, write_report=False)
-            res["real_time_factor_px4_pid"] = r2.summary["real_time_factor"]
     return res
 
 
@@ -704,7 +714,7 @@ def table_rows(r: dict[str, Any]) -> list[tuple[str, str, str]]:
     sl, cd, ol = r["socket_limit"], r["codec"], r["offboard_latency"]
     phys_us = 1e6 / 1000.0
     rows = [
-        ("in-process closed loop (paper, robust)", _fmt(ip["real_time_factor"], "x RT", 2),
+        ("in-process closed loop, compiled (paper, robust)", _fmt(ip["real_time_factor"], "x RT", 1),
          f"{ref['inprocess_speedup']:.1f}x the solve_ivp reference plant alone"),
         ("reference plant, solve_ivp at 1 kHz", _fmt(ref["solve_ivp_real_time_factor"], "x RT", 2),
          f"{ref['solve_ivp_step_us']:.0f} us a step, {ref['solve_ivp_evaluations_per_step']:.1f} evaluations; "
@@ -712,11 +722,14 @@ def table_rows(r: dict[str, Any]) -> list[tuple[str, str, str]]:
         ("quadlink plant alone (physics step)", _fmt(ref["quadlink_plant_real_time_factor"], "x RT", 1),
          f"{ref['plant_speedup']:.1f}x the solve_ivp reference"),
     ]
+    rows.append(("in-process, Python objects (reference loop)", _fmt(ip["real_time_factor_python_loop"], "x RT", 2),
+                 f"the compiled loop is {ip['real_time_factor'] / ip['real_time_factor_python_loop']:.0f}x faster"))
     if "real_time_factor_python_esc" in ip:
-        rows.append(("in-process, Python ESC (QUADLINK_NO_JIT path)", _fmt(ip["real_time_factor_python_esc"], "x RT", 2),
-                     f"compiled is {ip['real_time_factor'] / ip['real_time_factor_python_esc']:.2f}x faster"))
-        rows.append(("in-process, px4_pid", _fmt(ip["real_time_factor_px4_pid"], "x RT", 2),
-                     f"{ip['real_time_factor_px4_pid'] / ip['real_time_factor']:.2f}x the robust run"))
+        rows.append(("in-process, Python objects and ESC (QUADLINK_NO_JIT path)",
+                     _fmt(ip["real_time_factor_python_esc"], "x RT", 2),
+                     f"the compiled loop is {ip['real_time_factor'] / ip['real_time_factor_python_esc']:.0f}x faster"))
+    rows.append(("in-process compiled, px4_pid", _fmt(ip["real_time_factor_px4_pid"], "x RT", 1),
+                 f"{ip['real_time_factor_px4_pid'] / ip['real_time_factor']:.2f}x the robust run"))
     rows += [
         ("--mode mock chain (ci_smoke)", _fmt(mk["real_time_factor"], "x RT", 2),
          f"whole run {_fmt(mk['run_real_time_factor'], 'x', 2)} (start-up included), "

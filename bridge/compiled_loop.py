@@ -25,6 +25,7 @@ from ``CompiledLoop``; the runner then flies the Python loop and says so.
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
 
 import numpy as np
@@ -417,6 +418,12 @@ class CompiledLoop:
     @property
     def crash_reason(self) -> str:
         return PK.crash_reason(self.X, self.sim)
+
+    def compile(self) -> float:
+        """Compile (or load from numba's disk cache) the loop's kernel without stepping; returns seconds."""
+        t0 = time.perf_counter()
+        self.step_chunk(0, np.zeros((1, self.n_cols)))
+        return time.perf_counter() - t0
 
     def run(self, log, progress=None, chunk_rows: int = 2000) -> None:
         """Fly to the end (or the crash), streaming rows to ``log`` (LogWriter) chunk by chunk.

@@ -220,6 +220,12 @@ def run_inprocess(scenario: Scenario, out_dir: str | os.PathLike[str] | None = N
 
             fast = CompiledLoop(scenario, sim, controller, reference, columns, n_std, bool(delta_cols), model_idx)
             loop_note = "compiled"
+            if bar.enabled:
+                sys.stderr.write("loading the compiled loop (the first run on a machine compiles it: ~30 s)\r")
+                sys.stderr.flush()
+            compile_s = fast.compile()  # outside the timed loop: the real-time factor is the loop's own
+            if bar.enabled and compile_s > 2.0:
+                sys.stderr.write(f"\ncompiled the closed loop in {compile_s:.0f} s (cached for the next runs)\n")
         except NotImplementedError as exc:
             if compiled:
                 log.close()

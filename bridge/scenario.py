@@ -39,6 +39,7 @@ first one first, e.g.::
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import difflib
 import math
@@ -719,8 +720,33 @@ def _node_lines(node: yaml.Node, path: str, lines: dict[str, int], leaves: set[s
 _Origin = tuple[str, "int | None", str]
 
 
+_FILE_CACHE: dict[tuple, tuple[dict[str, Any], dict[str, _Origin], set[str]]] = {}
+_FILE_CACHE_MAX = 64
+
+
 def _read_file(path: Path, shown: str) -> tuple[dict[str, Any], dict[str, _Origin], set[str]]:
-    """One YAML file -> (mapping, origin of each key path, leaf paths). Syntax errors name the line."""
+    """One YAML file -> (mapping, origin of each key path, leaf paths). Syntax errors name the line.
+
+    A file read before and unchanged since (same size and mtime) comes from a cache, as a deep copy:
+    a campaign loads the same scenario for every sample, and parsing it was half a sample's overhead.
+    """
+    try:
+        st = path.stat()
+        key: tuple | None = (str(path.resolve()), st.st_mtime_ns, st.st_size, shown)
+    except OSError:
+        key = None
+    hit = _FILE_CACHE.get(key) if key is not None else None
+    if hit is not None:
+        return copy.deepcopy(hit)
+    got = _read_file_uncached(path, shown)
+    if key is not None:
+        if len(_FILE_CACHE) >= _FILE_CACHE_MAX:
+            _FILE_CACHE.clear()
+        _FILE_CACHE[key] = copy.deepcopy(got)
+    return got
+
+
+def _read_file_uncached(path: Path, shown: str) -> tuple[dict[str, Any], dict[str, _Origin], set[str]]:
     try:
         with path.open("rb") as f:
             raw = f.read(MAX_FILE_BYTES + 1)
