@@ -108,8 +108,25 @@ def _load(args: argparse.Namespace):
     return load_scenario(args.scenario, overrides)
 
 
+def _return_freed_memory_to_the_os() -> None:
+    """glibc: allocations from 1 MiB up are mmapped and given back when freed.
+
+    Its default threshold adapts upwards after the first large free, after which a long flight's
+    summary columns (MBs each) land on the heap and the process keeps their pages. A no-op elsewhere.
+    """
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").mallopt(-3, 1 << 20)  # M_MMAP_THRESHOLD
+    except (OSError, AttributeError):
+        pass
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    _return_freed_memory_to_the_os()
     if argv and argv[0] in ("sim", "autopilot", "offboard", "proxy", "bench", "campaign", "replicate"):
         return _delegate(argv[0], argv[1:])
     args = _parser().parse_args(argv)

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
 
@@ -274,6 +274,88 @@ def read_log(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
 
 
 READ_BLOCK_BYTES = 4 << 20  # read_log's block: large enough for few reads, small beside a long log
+# Logs up to this size are read whole (fast); larger ones through LogColumns, a group of columns at a time.
+WHOLE_READ_MAX_BYTES = 48 << 20
+
+
+def read_log_columns(path: str | os.PathLike[str], names: Sequence[str], *, every: int = 1
+                     ) -> dict[str, np.ndarray]:
+    """Only the columns ``names`` of a log (every ``every``-th row from the first), in one pass over the file.
+
+    Memory is those columns plus one block, however long the log: what a long flight's summary and
+    figures need instead of ``read_log``'s whole table. Unknown names raise KeyError.
+    """
+    cols = read_columns(path)
+    index = {c: j for j, c in enumerate(cols)}
+    missing = [n for n in names if n not in index]
+    if missing:
+        raise KeyError(f"read_log_columns: {os.fspath(path)} has no column {missing[0]!r}")
+    if every < 1:
+        raise ValueError("read_log_columns: every must be >= 1")
+    nc = len(cols)
+    sel = np.array([index[n] for n in names], dtype=np.intp)
+    with open(path, "rb") as f:
+        n_rows = os.fstat(f.fileno()).st_size // (DTYPE.itemsize * nc)
+        n_out = -(-n_rows // every) if n_rows else 0
+        # One array per column (not views of one table), so that dropping a column frees its memory.
+        out = [np.empty(n_out, dtype=np.float64) for _ in names]
+        block = max(every, (READ_BLOCK_BYTES // (DTYPE.itemsize * nc)) // every * every)
+        done = got = 0
+        while done < n_rows:
+            k = min(block, n_rows - done)
+            rows = np.fromfile(f, dtype=DTYPE, count=k * nc)
+            k = rows.size // nc
+            if k == 0:
+                break
+            part = rows[:k * nc].reshape(k, nc)[::every]  # block starts are multiples of every
+            m = part.shape[0]
+            for j, c in enumerate(sel):
+                out[j][got:got + m] = part[:, c]
+            got += m
+            done += k
+    return {name: out[j][:got] for j, name in enumerate(names)}
+
+
+class LogColumns(Mapping[str, np.ndarray]):
+    """A log on disk as a column mapping that holds only the columns last asked for.
+
+    ``prefetch(names)`` reads a group of columns in one pass (dropping the group held before);
+    ``log[name]`` of a column not held reads that one column. bridge.metrics prefetches one group
+    per section, so a long flight's summary needs a few columns' memory, not the whole log's.
+    """
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = os.fspath(path)
+        self.columns = read_columns(path)
+        self._held: dict[str, np.ndarray] = {}
+
+    def prefetch(self, names: Sequence[str]) -> None:
+        want = [n for n in dict.fromkeys(names) if n in self.columns]
+        self._held = read_log_columns(self.path, want) if want else {}
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        got = self._held.get(name)
+        if got is None:
+            if name not in self.columns:
+                raise KeyError(name)
+            got = self._held[name] = read_log_columns(self.path, [name])[name]
+        return got
+
+    def __iter__(self):
+        return iter(self.columns)
+
+    def __len__(self) -> int:
+        return len(self.columns)
+
+    def __contains__(self, name: object) -> bool:
+        return name in self.columns
+
+
+def log_size_bytes(path: str | os.PathLike[str]) -> int:
+    try:
+        return os.path.getsize(path)
+    except OSError:
+        return 0
 
 
 def read_last_row(path: str | os.PathLike[str]) -> dict[str, float] | None:

@@ -76,6 +76,16 @@ def _rms(a: np.ndarray) -> float | None:
     return _num(np.sqrt(np.mean(a * a)))
 
 
+def _rms_of_parts(parts: Iterable[np.ndarray]) -> float | None:
+    """_rms of the parts joined, without joining them: the finite values' squares summed part by part."""
+    total, count = 0.0, 0
+    for a in parts:
+        a = a[np.isfinite(a)]
+        total += float(np.sum(a * a))
+        count += int(a.size)
+    return _num(math.sqrt(total / count)) if count else None
+
+
 def _motor_indices(log: Mapping[str, np.ndarray], prefix: str, suffix: str) -> list[int]:
     """1-based motor indices i for which ``{prefix}{i}{suffix}`` is a column."""
     out: list[int] = []
@@ -151,6 +161,19 @@ def _band_entry(t: np.ndarray, y: np.ndarray, r_final: float, band: float) -> fl
     return float(t[int(idx[-1]) + 1 if idx.size else 0])
 
 
+def _prefetch(log: Mapping[str, np.ndarray], names: Iterable[str]) -> None:
+    """Ask a lazily read log (bridge.logging.LogColumns) for the columns of the next section in one pass."""
+    fetch = getattr(log, "prefetch", None)
+    if fetch is not None:
+        fetch(list(names))
+
+
+def _pair(log: Mapping[str, np.ndarray], a: str, b: str) -> tuple[np.ndarray, np.ndarray]:
+    """Columns a and b as float arrays (read together from a LogColumns log)."""
+    _prefetch(log, [a, b])
+    return np.asarray(log[a], float), np.asarray(log[b], float)
+
+
 def compute_metrics(log: Mapping[str, np.ndarray], *, settle_band_fraction: float = 0.02,
                     convergence_time_s: float | None = None,
                     raw_target_m: np.ndarray | None = None) -> dict[str, Any]:
@@ -160,6 +183,9 @@ def compute_metrics(log: Mapping[str, np.ndarray], *, settle_band_fraction: floa
     or None; the ``*_raw_m`` metrics are None without it.
     """
     conv_s = DEFAULT_CONVERGENCE_TIME_S if convergence_time_s is None else float(convergence_time_s)
+    # Each section names its columns first: a LogColumns log reads them in one pass (and drops the last
+    # section's), so memory is one section's columns; a plain dict ignores this.
+    _prefetch(log, ["t_s", *(f"e{a}_m" for a in AXES)])
     t = np.asarray(log.get("t_s", np.empty(0)), dtype=float)
     n = int(t.size)
     m: dict[str, Any] = {"n_samples": n,
@@ -182,6 +208,7 @@ def compute_metrics(log: Mapping[str, np.ndarray], *, settle_band_fraction: floa
         m["rms_position_error_m"] = None
     # --- against the unshaped target (module docstring, "Honest figures")
     raw = None if raw_target_m is None else np.asarray(raw_target_m, dtype=float)
+    _prefetch(log, [f"{a}_m" for a in AXES])
     if n and raw is not None and raw.shape == (n, 3) and all(f"{a}_m" in log for a in AXES):
         p = np.column_stack([np.asarray(log[f"{a}_m"], float) for a in AXES])
         eraw = np.sqrt(np.sum((p - raw) ** 2, axis=1))
@@ -196,6 +223,7 @@ def compute_metrics(log: Mapping[str, np.ndarray], *, settle_band_fraction: floa
     settle_abs: list[float | None] = []
     ref_settle: list[float | None] = []
     for a in AXES:
+        _prefetch(log, [f"{a}_m", f"{a}_ref_m"])
         pos, ref = log.get(f"{a}_m"), log.get(f"{a}_ref_m")
         if n and pos is not None and ref is not None:
             ref_a = np.asarray(ref, float)
@@ -227,6 +255,7 @@ def compute_metrics(log: Mapping[str, np.ndarray], *, settle_band_fraction: floa
     else:
         m["settling_time_s"] = None
         m["max_position_error_after_settling_m"] = None
+    del errs, enorm  # a long flight's summary keeps one section's columns at a time
     ts, tr_ = m["settling_time_s"], m["reference_settling_time_s"]
     m["settling_lag_s"] = _num(ts - tr_) if ts is not None and tr_ is not None else None
 
@@ -234,20 +263,20 @@ def compute_metrics(log: Mapping[str, np.ndarray], *, settle_band_fraction: floa
     late = t >= t0 + TRANSIENT_SKIP_S if n else np.zeros(0, bool)
     idx_w = [i for i in _motor_indices(log, "omega_", "_rad_s") if f"omega_ref_{i}_rad_s" in log]
     if n and idx_w and late.any():
-        ew = np.concatenate([(np.asarray(log[f"omega_{i}_rad_s"], float)
-                              - np.asarray(log[f"omega_ref_{i}_rad_s"], float))[late] for i in idx_w])
-        m["rms_motor_speed_error_rad_s"] = _rms(ew)
+        m["rms_motor_speed_error_rad_s"] = _rms_of_parts(
+            np.subtract(*_pair(log, f"omega_{i}_rad_s", f"omega_ref_{i}_rad_s"))[late] for i in idx_w)
     else:
         m["rms_motor_speed_error_rad_s"] = None
     idx_i = [i for i in _motor_indices(log, "current_", "_A") if f"current_ref_{i}_A" in log]
     if n and idx_i and late.any():
-        ei = np.concatenate([(np.asarray(log[f"current_{i}_A"], float)
-                              - np.asarray(log[f"current_ref_{i}_A"], float))[late] for i in idx_i])
-        m["rms_current_error_A"] = _rms(ei)  # NaN references (no current loop) drop out; all NaN -> None
+        # NaN references (no current loop) drop out; all NaN -> None
+        m["rms_current_error_A"] = _rms_of_parts(
+            np.subtract(*_pair(log, f"current_{i}_A", f"current_ref_{i}_A"))[late] for i in idx_i)
     else:
         m["rms_current_error_A"] = None
 
     sat_cols = [f"sat_motor_{i}" for i in _motor_indices(log, "sat_motor_", "")]
+    _prefetch(log, sat_cols)
     if n and sat_cols:
         sat_any = np.zeros(n, dtype=bool)
         for c in sat_cols:
@@ -256,20 +285,24 @@ def compute_metrics(log: Mapping[str, np.ndarray], *, settle_band_fraction: floa
         # Each sample stands for one controller period: count * median step.
         dt = float(np.median(np.diff(t))) if n > 1 else 0.0
         m["saturation_time_s"] = _num(float(np.count_nonzero(sat_any)) * dt)
+        del sat_any
     else:
         m["saturation_fraction"] = None
         m["saturation_time_s"] = None
 
     # --- attitude and energy
+    _prefetch(log, ["phi_rad", "theta_rad", "v_bat_V", "battery_current_A"])
     if n and "phi_rad" in log and "theta_rad" in log:
         c = np.cos(np.asarray(log["phi_rad"], float)) * np.cos(np.asarray(log["theta_rad"], float))
         tilt = np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))  # angle between body z and world z
         m["peak_tilt_deg"] = _num(np.nanmax(tilt)) if np.isfinite(tilt).any() else None
+        del c, tilt
     else:
         m["peak_tilt_deg"] = None
     if n > 1 and "v_bat_V" in log and "battery_current_A" in log:
         power = np.asarray(log["v_bat_V"], float) * np.asarray(log["battery_current_A"], float)
         m["energy_J"] = _num(np.trapezoid(power, t))
+        del power
     else:
         m["energy_J"] = None
 
@@ -277,17 +310,24 @@ def compute_metrics(log: Mapping[str, np.ndarray], *, settle_band_fraction: floa
     conv = t >= t0 + conv_s if n else np.zeros(0, bool)
     for ch in ESTIMATOR_CHANNELS:
         if f"xi2_{ch}" in log and f"delta_{ch}" in log:
-            d = np.asarray(log[f"xi2_{ch}"], float) - np.asarray(log[f"delta_{ch}"], float)
+            d = np.subtract(*_pair(log, f"xi2_{ch}", f"delta_{ch}"))
             m[f"estimator_rms_error_{ch}"] = _rms(d[conv]) if n and conv.any() else None
     # --- the ESC's super-twisting estimators: xi_2 -> delta over all motors (equations.md section 7)
     for key, xi, delta, unit in (("omega", "xi_omega2_", "delta_omega_", "rad_s2"), ("i", "xi_i2_", "delta_i_", "A_s")):
         idx = [i for i in _motor_indices(log, xi, "") if f"{delta}{i}" in log]
         if n and idx and conv.any():
-            xs = np.concatenate([np.asarray(log[f"{xi}{i}"], float)[conv] for i in idx])
-            ds = np.concatenate([np.asarray(log[f"{delta}{i}"], float)[conv] for i in idx])
-            ok = np.isfinite(ds)
-            m[f"esc_estimator_rms_error_{key}_{unit}"] = _rms(xs - ds)
-            m[f"esc_delta_{key}_std_{unit}"] = _num(np.std(ds[ok])) if ok.any() else None
+            errs_i, ds_ok = [], []
+            for i in idx:
+                x_i, d_i = (c[conv] for c in _pair(log, f"{xi}{i}", f"{delta}{i}"))
+                errs_i.append(x_i - d_i)
+                ds_ok.append(d_i[np.isfinite(d_i)])
+                del x_i, d_i
+            m[f"esc_estimator_rms_error_{key}_{unit}"] = _rms_of_parts(errs_i)
+            del errs_i
+            ds = np.concatenate(ds_ok)
+            del ds_ok
+            m[f"esc_delta_{key}_std_{unit}"] = _num(np.std(ds)) if ds.size else None
+            del ds
         else:
             m[f"esc_estimator_rms_error_{key}_{unit}"] = None
             m[f"esc_delta_{key}_std_{unit}"] = None

@@ -66,6 +66,11 @@ def _import_matplotlib() -> None:
     """Import what figures need, before forking workers, so that each does not import it again."""
     from matplotlib.backends import backend_agg  # noqa: F401
     import mpl_toolkits.mplot3d  # noqa: F401
+    from matplotlib.mathtext import MathTextParser
+
+    # The mathtext grammar is built once per process (~0.15 s of pyparsing): build it here, before
+    # the fork, so that the drawing children inherit it instead of each building its own.
+    MathTextParser("agg").parse(r"$e_{x 1}\,\xi_2$", dpi=DPI)
 
 MAX_POINTS = 2000  # per series; >= 2 points per pixel column of a 4-inch panel at 90 dpi
 DPI = 90
@@ -150,7 +155,8 @@ def _new_figure(rows: int, cols: int, title: str, width: float | None = None) ->
 
 def _save(fig: Figure, out_dir: Path, name: str) -> str:
     filename = f"{name}.png"
-    fig.savefig(out_dir / filename, dpi=DPI)
+    # zlib level 1: a third of the encoding time of the default 6, for PNGs ~15 % larger.
+    fig.savefig(out_dir / filename, dpi=DPI, pil_kwargs={"compress_level": 1})
     return filename
 
 
@@ -1048,6 +1054,10 @@ def write_report(out_dir: str | os.PathLike[str], summary: Mapping[str, Any], fi
         lines += ["## State estimate", ""] + list(extras.lines)
 
     lines += ["## Figures", ""]
+    stride = summary.get("report_row_stride")
+    if stride:
+        lines += [f"A long flight: the figures are drawn from one log row in {stride} (the metrics above "
+                  "from every row).", ""]
     if not draw and not figures:
         lines += ["Not drawn (`quadlink run --no-figures`). The log (`log.f64`) has every series; "
                   "`quadlink export RUN_DIR --csv` writes it as CSV.", ""]

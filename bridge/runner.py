@@ -27,7 +27,7 @@ import sys
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
@@ -38,7 +38,8 @@ from sim.sensors import SensorSuite
 from sim.simulator import Simulator
 from sim.wind import make_wind
 
-from .logging import LOG_FILE, LogWriter, read_log, standard_columns
+from .logging import (LOG_FILE, WHOLE_READ_MAX_BYTES, LogColumns, LogWriter, log_row_count, log_size_bytes, read_log,
+                      read_log_columns, standard_columns)
 from .metrics import compute_metrics, evaluate_expectations, raw_target_series
 from .scenario import Scenario
 
@@ -92,7 +93,7 @@ class RunResult:
     out_dir: Path
     summary: dict[str, Any]
     exit_code: int
-    log: dict[str, np.ndarray] | None = None  # the run's log as read once for the summary (read_log)
+    log: Mapping[str, np.ndarray] | None = None  # the run's log as read once for the summary (load_run_log)
 
 
 class Progress:
@@ -300,7 +301,7 @@ def run_inprocess(scenario: Scenario, out_dir: str | os.PathLike[str] | None = N
         log.close()
         bar.close()
     wall_s = time.perf_counter() - wall0
-    data = read_log(log_path)  # once: the summary and the report share it
+    data = load_run_log(log_path)  # once: the summary and the report share it
     t_end_s, crash_reason = (fast.t_us * 1e-6, fast.crash_reason) if fast is not None else (sim.t_us * 1e-6,
                                                                                             tr.crash_reason)
     summary = summarize(scenario, out, status, error, wall_s, t_end_s, crash_reason, {"loop": loop_note}, log=data)
@@ -310,6 +311,27 @@ def run_inprocess(scenario: Scenario, out_dir: str | os.PathLike[str] | None = N
     if error and status == "failed":
         summary["traceback_hint"] = "see summary.json 'error'"
     return RunResult(out, summary, code, data)
+
+
+REPORT_MAX_ROWS = 20_000  # a long flight's figures are drawn from every k-th row, at most this many
+
+
+def load_run_log(path: Path) -> Mapping[str, np.ndarray]:
+    """A run's log for its summary and report: read whole when it is small, else as LogColumns
+    (a section's columns at a time), so that memory does not grow with the flight's length."""
+    if log_size_bytes(path) <= WHOLE_READ_MAX_BYTES:
+        return read_log(path)
+    return LogColumns(path)
+
+
+def report_view(log: Mapping[str, np.ndarray], path: Path) -> tuple[Mapping[str, np.ndarray], int]:
+    """(the log the figures and tables are drawn from, the row stride): a LogColumns log becomes its
+    every k-th row (k chosen for at most REPORT_MAX_ROWS rows), read in one pass; a dict stays itself."""
+    if not isinstance(log, LogColumns):
+        return log, 1
+    n = log_row_count(path)
+    every = max(1, -(-n // REPORT_MAX_ROWS))
+    return read_log_columns(path, list(log.columns), every=every), every
 
 
 def _fill_row(row: np.ndarray, t_s: float, tr, ref: FlatReference, cmd, tel: np.ndarray, n: int) -> None:
@@ -396,7 +418,10 @@ def _write_report(out: Path, summary: dict[str, Any], log: dict[str, np.ndarray]
     from .report import write_plots, write_report
 
     if log is None:
-        log = read_log(out / LOG_FILE)
+        log = load_run_log(out / LOG_FILE)
+    log, every = report_view(log, out / LOG_FILE)
+    if every > 1:
+        summary = {**summary, "report_row_stride": every}
     drawn = write_plots(log, out, [c for c in log if c not in standard_columns()]) if figures else []
     write_report(out, summary, drawn, log=log, draw=figures, run_logs=run_logs)
 
