@@ -35,7 +35,6 @@ from __future__ import annotations
 from typing import Sequence
 
 import numpy as np
-from scipy.linalg import expm
 
 from sim.params import ParamError
 
@@ -165,6 +164,8 @@ class FilteredDifferentiator:
         big[m - 1, :m] = -coeffs[:0:-1]  # -[a_0, a_1, ..., a_{m-1}]
         big[m - 1, m] = w ** m
         big[m, m + 1] = 1.0
+        from scipy.linalg import expm  # here: scipy.linalg costs 0.2 s to import, and few runs need it
+
         E = expm(big * dt_s)
         phi = tuple(tuple(float(v) for v in row[:m]) for row in E[:m])
         g_u = tuple(float(v) for v in E[:m, m])  # from u(k-1)
