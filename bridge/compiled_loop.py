@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import math
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -322,8 +321,6 @@ class CompiledLoop:
         n = sim.n
         esc = sim.esc_law
         self.sim = sim
-        if sim.sensors is not None and not sim.sensors.config.enabled:
-            pass  # sensors_update returns at once for a disabled suite
         speed_loop = sim._speed_loop
         if speed_loop and (esc is None or esc.compiled_step(sim._dt_esc) is None):
             raise NotImplementedError("the ESC law has no compiled kernel")
@@ -456,7 +453,3 @@ class CompiledLoop:
     @property
     def pending_row(self) -> np.ndarray:
         return self.pend
-
-
-def source_root() -> Path:
-    return Path(__file__).resolve().parent.parent

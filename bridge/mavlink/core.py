@@ -32,6 +32,13 @@ unpacks a whole, known-good frame):
 4. Sequence numbers are tracked per (system, component); a gap of ``k`` counts
    ``k`` drops (MAVLink's definition of packet loss).
 
+Decoding. A checked frame becomes the message object pymavlink's
+``MAVLink.decode`` gives (``_decode``: same fields, header and buffers; every
+message of the dialect is compared in tests/test_lean_step.py) without its
+second CRC pass, signature bookkeeping and per-call layout work: ~3 us instead
+of 7-13 us. ``send_fields`` / ``send_payload`` frame a payload packed by the
+caller (the hot messages of the HIL step) with the bytes ``send`` gives.
+
 Cost of garbage. Runs of garbage are skipped by one C-level regular-expression
 search for the next plausible start; each plausible start costs one header
 check and at most one C-level CRC over at most 263 bytes, then the scan moves
@@ -123,6 +130,9 @@ _HEADER_V2 = 10
 _HEADER_V1 = 6
 _SIGNATURE_LEN = 13
 _IFLAG_SIGNED = 0x01
+_HEADER_V2_STRUCT = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sys, comp, msgid (24 bit)
+_CRC_STRUCT = struct.Struct("<H")
+_SIGN_HEAD_STRUCT = struct.Struct("<BQ")  # link id, 48-bit timestamp (the first 7 bytes)
 # A plausible frame start: a MAVLink 2 marker, a payload length > 0 and incompatibility flags 0 or 1
 # (signed), or a MAVLink 1 marker and a length > 0; or such a start cut off by the end of the buffer
 # (its header is still to come). Any other marker byte is garbage, skipped in C.
@@ -442,6 +452,32 @@ class LinkStatistics:
         }
 
 
+_MAVLinkHeader = mavlink2.MAVLink_header
+
+
+def _decode_plan(cls: Any) -> tuple:
+    """How ``MAVLink.decode`` turns ``cls.unpacker``'s items into ``cls(*args)``: (cls, payload size, no
+    arrays?, per argument the item index (or (first item, count)), the arguments that are strings)."""
+    orders, lengths = cls.orders, cls.lengths
+    size = cls.unpacker.size
+    zero = cls.unpacker.unpack(bytes(size))
+    if sum(lengths) == len(lengths):
+        slots: tuple = tuple(orders)
+        simple = True
+        kinds = [zero[j] for j in slots]
+    else:
+        simple = False
+        sl = []
+        for order in orders:
+            n = lengths[order]
+            tip = sum(lengths[:order])
+            sl.append((tip, 1 if (n == 1 or isinstance(zero[tip], bytes)) else n))
+        slots = tuple(sl)
+        kinds = [zero[a] if n == 1 else None for a, n in slots]
+    chars = tuple(k for k, v in enumerate(kinds) if isinstance(v, bytes))
+    return cls, size, simple, slots, chars
+
+
 # ----------------------------------------------------------------------------- connection
 class MavlinkConnection:
     """One end of a MAVLink 2 link, without I/O.
@@ -479,6 +515,7 @@ class MavlinkConnection:
         self._events: deque[Any] = deque()
         self._last_seq: dict[tuple[int, int], int] = {}
         self._info: dict[int, tuple[int, bytes]] = {}  # msgid -> (largest payload, CRC_EXTRA byte)
+        self._plans: dict[int, tuple] = {}  # msgid -> how its payload's items become the constructor's arguments
         self.statistics = LinkStatistics()
 
     # ------------------------------------------------------------------ receiving
@@ -623,7 +660,7 @@ class MavlinkConnection:
                 i += flen  # a genuine frame (its CRC is good), refused whole: nothing to resync on inside
                 continue
             try:
-                msg = self._rx.decode(buf[i:i + flen])
+                msg = self._decode(buf, i, hlen, plen, flen, msgid)
             except Exception:
                 st.decode_errors += 1
                 i += 1
@@ -639,6 +676,40 @@ class MavlinkConnection:
         st.bad_crc += bad_crc
         if i:
             del buf[:i]
+
+    def _decode(self, buf: bytearray, i: int, hlen: int, plen: int, flen: int, msgid: int) -> Any:
+        """pymavlink's ``MAVLink.decode`` of the checked frame ``buf[i:i + flen]``, without what the parser
+        has already done (framing, the CRC, the signature): the same message object (its fields, header,
+        ``_msgbuf``, ``_payload``, ``_crc``; tests/test_lean_step.py compares every message of the
+        dialect) at a third of the cost. ``plen`` <= the message's size (checked by the caller)."""
+        plan = self._plans.get(msgid)
+        if plan is None:
+            plan = self._plans[msgid] = _decode_plan(self._map[msgid])
+        cls, size, simple, slots, chars = plan
+        frame = buf[i:i + flen]
+        start = hlen + plen
+        payload = bytes(frame[hlen:start])
+        if plen < size:
+            payload += bytes(size - plen)  # MAVLink 2 truncated the trailing zeros
+        t = cls.unpacker.unpack(payload)
+        if simple:
+            args = [t[j] for j in slots]
+        else:
+            args = [t[a] if n == 1 else list(t[a:a + n]) for a, n in slots]
+        for k in chars:
+            args[k] = args[k].rstrip(b"\x00")
+        m = cls(*args)
+        if frame[0] == _STX_V2:
+            iflags, cflags, seq, sysid, compid = frame[2], frame[3], frame[4], frame[5], frame[6]
+        else:
+            iflags = cflags = 0
+            seq, sysid, compid = frame[2], frame[3], frame[4]
+        m._signed = False  # the decoder holds no key (signatures are checked in _verify)
+        m._msgbuf = frame
+        m._payload = frame[6:start]  # (sic: pymavlink's slice, from 6 whatever the header length)
+        m._crc = frame[start] | (frame[start + 1] << 8)
+        m._header = _MAVLinkHeader(msgid, iflags, cflags, plen, seq, sysid, compid)
+        return m
 
     def _verify(self, buf: bytearray, i: int, flen: int, v2: bool, msgid: int) -> bool:
         """Signing checks of the CRC-good frame ``buf[i:i + flen]``; False (counted) to drop it."""
@@ -690,6 +761,44 @@ class MavlinkConnection:
         self._last_seq[key] = seq
 
     # ------------------------------------------------------------------ sending
+    def send_fields(self, cls: Any, *fields: Any) -> bytes:
+        """``send(cls(...))`` without the message object: ``fields`` in ``cls.unpacker``'s (wire) order,
+        arrays spread out. The same bytes as ``send`` (tests/test_lean_step.py), at a fraction of its
+        cost, for the messages sent every step (HIL_SENSOR, ODOMETRY, ...)."""
+        try:
+            payload = cls.unpacker.pack(*fields)
+        except struct.error as e:
+            raise MavlinkLocalError(f"cannot pack {cls.msgname}: {e}") from e
+        return self.send_payload(cls.id, cls.crc_extra, payload, cls.msgname)
+
+    def send_payload(self, msgid: int, crc_extra: int, payload: bytes, name: str) -> bytes:
+        """Frame a packed payload as ``send`` does: MAVLink 2, trailing zeros dropped (at least one byte
+        kept), our ids and sequence number, CRC with ``crc_extra``, signed when the link signs."""
+        mav = self.mav
+        body = payload.rstrip(b"\x00") or payload[:1]
+        signing = self.signing
+        head = _HEADER_V2_STRUCT.pack(_STX_V2, len(body), _IFLAG_SIGNED if signing is not None else 0, 0, mav.seq,
+                                      mav.srcSystem, mav.srcComponent, msgid & 0xFFFF, msgid >> 16)
+        frame = head + body
+        crc = _mcrf4xx(_EXTRA_BYTES[crc_extra & 0xFF], _mcrf4xx(frame[1:], 0xFFFF))
+        frame += _CRC_STRUCT.pack(crc)
+        if signing is not None:
+            ts = self._sign_ts + 1
+            if signing.clock is not None:
+                c = signing_timestamp(signing.clock())
+                if c > ts:
+                    ts = c
+            self._sign_ts = ts
+            mav.signing.timestamp = ts + 1  # as pymavlink leaves it after signing a frame
+            frame += _SIGN_HEAD_STRUCT.pack(signing.link_id, ts)[:7]
+            frame += hashlib.sha256(signing.key.secret + frame).digest()[:_SIGNATURE_BYTES]
+        mav.seq = (mav.seq + 1) & 0xFF
+        st = self.statistics
+        st.frames_out += 1
+        st.bytes_out += len(frame)
+        st.messages_out[name] = st.messages_out.get(name, 0) + 1
+        return frame
+
     def send(self, msg: Any) -> bytes:
         """Pack ``msg`` (a pymavlink message) with our ids and the next sequence number (signed when the
         link signs: timestamp ``max(last + 1, clock)``)."""

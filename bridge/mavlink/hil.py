@@ -53,6 +53,19 @@ then the interval streams that are due, in ``STREAM_IDS`` order: HEARTBEAT,
 HIL_STATE_QUATERNION, RAW_RPM, ESC_STATUS, ESC_INFO, BATTERY_STATUS and
 ODOMETRY last (so a step's ODOMETRY closes it).
 
+The messages of every step (HIL_SENSOR, HIL_GPS, HIL_STATE_QUATERNION,
+ODOMETRY, ESC_STATUS) are packed straight into their wire layout
+(``MavlinkConnection.send_fields``) from floats, without pymavlink's message
+objects: the same bytes (tests/test_lean_step.py), at ~1.5-5 us a message.
+What PX4 reads of them (v1.13 ``simulator_mavlink``): HIL_SENSOR and HIL_GPS
+(its sensors), ODOMETRY (vision/mocap odometry by ``estimator_type``),
+HIL_STATE_QUATERNION (ground truth for its log, at the interval it asks:
+5000 us); RAW_RPM becomes its ``rpm`` topic; ESC_STATUS, ESC_INFO and
+BATTERY_STATUS it ignores (they go at 10 Hz / 1 Hz / off unless asked; the
+mock autopilot asks for ESC_STATUS every step and passes it on). A simulator
+that offers ``sensor_block()`` (``bridge.mavlink.plant``) hands its sensors
+over as one flat array instead of sample objects.
+
 Actuators. ``controls[0..n-1]`` are the n ESC inputs in [0, 1], motor i =
 ``controls[i-1]`` (PX4's numbering = ours). A non-finite value (NaN, as PX4
 sends for a stopped output, or +-inf from a broken peer) becomes 0, never full
@@ -111,6 +124,14 @@ _INT16_MAX = 32767
 MAX_INTERVAL_US = 2**31 - 1
 _INF = float("inf")
 _NAN_COVARIANCE = [float("nan")] + [0.0] * 20  # MAVLink: NaN in the first element = covariance unknown
+# The messages sent every step, packed straight into their wire layout (MavlinkConnection.send_fields).
+_HIL_SENSOR = mavlink2.MAVLink_hil_sensor_message
+_HIL_GPS = mavlink2.MAVLink_hil_gps_message
+_HIL_STATE_QUATERNION = mavlink2.MAVLink_hil_state_quaternion_message
+_ODOMETRY = mavlink2.MAVLink_odometry_message
+_S = math.sqrt(0.5)  # units.q_ned_frd_from_q_enu_flu
+_TWO_PI = 2.0 * math.pi  # units.rad_s_to_rpm: w * 60 / (2 pi), in that order
+_MG_PER_M_S2 = units.G0_M_S2  # units.m_s2_to_mG: a / G0 * 1000
 
 
 @dataclass(frozen=True)
@@ -270,6 +291,8 @@ class HilSimulatorCore:
         self._sensors = _SensorState()
         self._esc_info_counter = 0
         self._kind_of: dict[type, str] = {}
+        # a compiled plant (bridge.mavlink.plant) hands its sensors over as one flat block, not as objects
+        self._sensor_block = getattr(sim, "sensor_block", None)
         self._streams = [_Stream(mid, cfg.default_interval_us(mid)) for mid in STREAM_IDS]
         self._stream_by_id = {s.msg_id: s for s in self._streams}
         self.safing = False  # between peers: the vehicle is being made safe (no peer may connect yet)
@@ -338,7 +361,7 @@ class HilSimulatorCore:
         self.sim.set_actuators(self._zeros, armed=False)
         self.sim.advance(self.config.step_us)
         self.statistics.safing_steps += 1
-        self._absorb_samples(self.sim.sensor_samples())  # keep the sensor state current, send nothing
+        self._absorb()  # keep the sensor state current, send nothing
         self._sensors.gps = None
         self._check_safe()
 
@@ -481,7 +504,7 @@ class HilSimulatorCore:
         sim.advance(self.config.step_us)
         st.steps += 1
         t = sim.t_us
-        self._absorb_samples(sim.sensor_samples())
+        self._absorb()
         self._emit_sensor(t)
         gps = self._sensors.gps
         if gps is not None:
@@ -507,6 +530,33 @@ class HilSimulatorCore:
         return data
 
     # ------------------------------------------------------------------ sensors -> messages
+    def _absorb(self) -> None:
+        """The step's new sensor samples, from the simulator's objects or a compiled plant's block."""
+        if self._sensor_block is not None:
+            self._absorb_block(self._sensor_block())
+        else:
+            self._absorb_samples(self.sim.sensor_samples())
+
+    def _absorb_block(self, out: Any) -> None:
+        """``_absorb_samples`` of a compiled plant's sensor block (sim.sensors_kernel's ``out`` layout:
+        counts of imu, baro, mag, gps since the last step, then each sensor's newest sample)."""
+        ss = self._sensors
+        ss.new_imu, ss.new_baro, ss.new_mag = out[0] > 0.0, out[1] > 0.0, out[2] > 0.0
+        if ss.new_imu:
+            ss.accel_frd = (float(out[5]), -float(out[6]), -float(out[7]))
+            ss.gyro_frd = (float(out[8]), -float(out[9]), -float(out[10]))
+        if ss.new_baro:
+            ss.abs_pressure_hpa = units.pa_to_hpa(float(out[12]))
+            ss.temperature_C = float(out[13])
+            ss.pressure_alt_m = float(out[14])
+        if ss.new_mag:
+            ss.mag_frd = (float(out[16]), -float(out[17]), -float(out[18]))
+        if out[3] > 0.0:
+            from sim.sensors import GpsSample
+
+            ss.gps = GpsSample(int(out[19]), float(out[20]), float(out[21]), float(out[22]),
+                               np.array(out[23:26]), float(out[26]), float(out[27]), int(out[28]), int(out[29]))
+
     def _absorb_samples(self, samples: list[Any]) -> None:
         ss = self._sensors
         imu = mag = baro = None
@@ -545,19 +595,21 @@ class HilSimulatorCore:
         if ss.new_baro:
             bits |= FIELDS_BARO
         a, g, m = ss.accel_frd, ss.gyro_frd, ss.mag_frd
-        msg = mavlink2.MAVLink_hil_sensor_message(
-            t, a[0], a[1], a[2], g[0], g[1], g[2], m[0], m[1], m[2],
-            ss.abs_pressure_hpa, 0.0, ss.pressure_alt_m, ss.temperature_C, bits, self.config.sensor_id)
-        self._out.append(self.conn.send(msg))
+        # packed straight into the wire layout (core.send_fields: the bytes of send(MAVLink_hil_sensor_message))
+        self._out.append(self.conn.send_fields(
+            _HIL_SENSOR, t, a[0], a[1], a[2], g[0], g[1], g[2], m[0], m[1], m[2],
+            ss.abs_pressure_hpa, 0.0, ss.pressure_alt_m, ss.temperature_C, bits, self.config.sensor_id))
         self.statistics.hil_sensor_sent += 1
 
     def _emit_gps(self, t: int, gps: Any) -> None:
         v = gps.velocity_world_m_s
         vn, ve, vd = float(v[1]), float(v[0]), -float(v[2])
         ground = math.hypot(vn, ve)
-        msg = mavlink2.MAVLink_hil_gps_message(
+        # wire order of HIL_GPS: time_usec, lat, lon, alt, eph, epv, vel, vn, ve, vd, cog, fix_type,
+        # satellites_visible, id, yaw
+        self._out.append(self.conn.send_fields(
+            _HIL_GPS,
             self.config.start_epoch_us + t,
-            int(gps.fix_type),
             units.deg_to_degE7(float(gps.lat_deg)),
             units.deg_to_degE7(float(gps.lon_deg)),
             units.m_to_mm(float(gps.alt_m)),
@@ -566,9 +618,9 @@ class HilSimulatorCore:
             units.m_s_to_cm_s(ground, units.UINT16),
             units.m_s_to_cm_s(vn), units.m_s_to_cm_s(ve), units.m_s_to_cm_s(vd),
             units.course_over_ground_cdeg(vn, ve),
+            int(gps.fix_type),
             units.saturate_int(float(gps.satellites), units.UINT8),
-            0, 0)
-        self._out.append(self.conn.send(msg))
+            0, 0))
         self.statistics.hil_gps_sent += 1
 
     def _emit_stream(self, msg_id: int, t: int) -> None:
@@ -578,11 +630,18 @@ class HilSimulatorCore:
             out.append(send(mavlink2.MAVLink_heartbeat_message(
                 self.config.mav_type, self.config.mav_autopilot, 0, 0, mavlink2.MAV_STATE_ACTIVE, 3)))
         elif msg_id == MSG_HIL_STATE_QUATERNION:
-            out.append(send(self._state_quaternion(t, tr)))
+            out.append(self._state_quaternion_frame(t, tr))
         elif msg_id == MSG_RAW_RPM:
             for k in range(self.n_motors):
                 out.append(send(mavlink2.MAVLink_raw_rpm_message(
                     k, units.rad_s_to_rpm(abs(float(tr.rotor_speed_rad_s[k]))))))
+        elif msg_id == MAVLINK_MSG_ID_ESC_STATUS and self.n_motors == 4:
+            # one message, packed straight into its wire layout (time_usec, rpm[4], voltage[4], current[4], index)
+            w, volt, amp = tr.rotor_speed_rad_s.tolist(), tr.motor_voltage_V.tolist(), tr.motor_current_A.tolist()
+            sat, i32 = units.saturate_int, units.INT32
+            out.append(self.conn.send_fields(
+                MAVLink_esc_status_message, t, sat(w[0] * 60.0 / _TWO_PI, i32), sat(w[1] * 60.0 / _TWO_PI, i32),
+                sat(w[2] * 60.0 / _TWO_PI, i32), sat(w[3] * 60.0 / _TWO_PI, i32), *volt, *amp, 0))
         elif msg_id == MAVLINK_MSG_ID_ESC_STATUS:
             for first in range(0, self.n_motors, 4):
                 idx = range(first, min(first + 4, self.n_motors))
@@ -604,7 +663,7 @@ class HilSimulatorCore:
                     first, t, self._esc_info_counter, self.n_motors, ESC_CONNECTION_TYPE_DSHOT,
                     (1 << len(flags)) - 1, flags + [0] * pad, [0, 0, 0, 0], [_INT16_MAX] * 4)))
         elif msg_id == MSG_ODOMETRY:
-            out.append(send(self._odometry(t, tr)))
+            out.append(self._odometry_frame(t, tr))
         elif msg_id == MSG_BATTERY_STATUS:
             v = float(tr.battery_voltage_V)
             mv = units.saturate_int(v * 1000.0, units.UINT16, nan_value=65535)
@@ -613,6 +672,58 @@ class HilSimulatorCore:
                 0, mavlink2.MAV_BATTERY_FUNCTION_ALL, mavlink2.MAV_BATTERY_TYPE_LIPO, _INT16_MAX, cells,
                 units.saturate_int(float(tr.battery_current_A) * 100.0, units.INT16, nan_value=-1),
                 -1, -1, -1)))
+
+    def _odometry_frame(self, t: int, tr: Any) -> bytes:
+        """``conn.send(self._odometry(t, tr))`` on floats, packed straight into ODOMETRY's wire layout."""
+        px, py, pz = tr.position_m.tolist()
+        vx, vy, vz = tr.velocity_m_s.tolist()
+        w, x, y, z = tr.quaternion.tolist()
+        p, q, r = tr.body_rates_rad_s.tolist()
+        # body FLU velocity R^T v (R: body FLU -> world ENU, sim.frames.quat_to_rotation)
+        r00, r01, r02 = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+        r10, r11, r12 = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+        r20, r21, r22 = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+        bx = r00 * vx + r10 * vy + r20 * vz
+        by = r01 * vx + r11 * vy + r21 * vz
+        bz = r02 * vx + r12 * vy + r22 * vz
+        qw, qx, qy, qz = _S * (w + z), _S * (x + y), _S * (x - y), _S * (w - z)  # units.q_ned_frd_from_q_enu_flu
+        if qw < 0.0:
+            qw, qx, qy, qz = -qw, -qx, -qy, -qz
+        # wire order: time_usec, x, y, z, q[4], vx, vy, vz, rates, pose_cov[21], vel_cov[21], frame_id,
+        # child_frame_id, reset_counter, estimator_type, quality
+        return self.conn.send_fields(
+            _ODOMETRY, t, py, px, -pz, qw, qx, qy, qz, bx, -by, -bz, p, -q, -r,
+            *_NAN_COVARIANCE, *_NAN_COVARIANCE, mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_BODY_FRD, 0,
+            self.config.odometry_estimator_type, 100)
+
+    def _state_quaternion_frame(self, t: int, tr: Any) -> bytes:
+        """``conn.send(self._state_quaternion(t, tr))`` on floats, packed straight into its wire layout."""
+        w, x, y, z = tr.quaternion.tolist()
+        qw, qx, qy, qz = _S * (w + z), _S * (x + y), _S * (x - y), _S * (w - z)  # units.q_ned_frd_from_q_enu_flu
+        if qw < 0.0:
+            qw, qx, qy, qz = -qw, -qx, -qy, -qz
+        p, q, r = tr.body_rates_rad_s.tolist()
+        vx, vy, vz = tr.velocity_m_s.tolist()
+        ax, ay, az = tr.acceleration_m_s2.tolist()
+        if self.home is not None:
+            lat, lon, alt = units.local_to_geodetic(tr.position_m, self.home)
+        else:
+            lat = lon = alt = 0.0
+        wind = getattr(tr, "wind_velocity_m_s", None)
+        if wind is not None:
+            wx, wy, wz = wind.tolist()
+            sx, sy, sz = vx - wx, vy - wy, vz - wz
+        else:
+            sx, sy, sz = vx, vy, vz
+        sat, i16 = units.saturate_int, units.INT16
+        tas = sat(math.sqrt(sx * sx + sy * sy + sz * sz) * 100.0, units.UINT16)
+        g = _MG_PER_M_S2
+        # wire order: time_usec, q[4], rates, lat, lon, alt, vx, vy, vz, ind_airspeed, true_airspeed, acc
+        return self.conn.send_fields(
+            _HIL_STATE_QUATERNION, t, qw, qx, qy, qz, p, -q, -r,
+            units.deg_to_degE7(lat), units.deg_to_degE7(lon), units.m_to_mm(alt),
+            sat(vy * 100.0, i16), sat(vx * 100.0, i16), sat(-vz * 100.0, i16), tas, tas,
+            sat(ay / g * 1000.0, i16), sat(ax / g * 1000.0, i16), sat(-az / g * 1000.0, i16))
 
     def _odometry(self, t: int, tr: Any) -> Any:
         """ODOMETRY as a vision/mocap source for PX4: pose in local NED about the simulator's world origin,

@@ -164,6 +164,7 @@ class TcpServer:
         self._client: socket.socket | None = None
         self._peer: Any = None
         self._out = bytearray()
+        self._want = selectors.EVENT_READ  # the client's registered interest
         self._pending: list[Event] = []  # events produced inside send() (a disconnect), reported by poll()
         self._closed = False
         self._accepting = True
@@ -290,6 +291,7 @@ class TcpServer:
         self._client, self._peer = sock, addr
         self._out.clear()
         self._sel.register(sock, selectors.EVENT_READ, "client")
+        self._want = selectors.EVENT_READ
         self.statistics.connections += 1
         self._update_listener()
         events.append(("connected", addr))
@@ -367,7 +369,9 @@ class TcpServer:
             self.statistics.bytes_sent += n
             del self._out[:n]
         want = selectors.EVENT_READ | (selectors.EVENT_WRITE if self._out else 0)
-        self._sel.modify(sock, want, "client")
+        if want != self._want:  # an epoll_ctl only when the interest changes (not on every step's send)
+            self._sel.modify(sock, want, "client")
+            self._want = want
 
     def _drop_client(self, events: list[Event], reason: str) -> None:
         sock = self._client
