@@ -32,107 +32,36 @@ import numpy as np
 from sim.jit import JIT_ENABLED, kernel, refresh_cache_on_change
 
 from controllers import kernel_layout as KL
-from controllers.motor_loop import _S_CREF, _S_XI1, _S_XI2, _S_XW1, _S_XW2, _compiled_law_kernel
+from controllers.motor_loop import _S_XI1, _S_XI2, _S_XW1, _S_XW2
 from controllers.outer_loop_kernel import outer_loop_step, pack_outer_loop
 from controllers.px4_pid_kernel import pack_px4_pid, px4_pid_step
 from controllers.reference_kernel import pack_reference, reference_sample
 from sim import plant_kernel as PK
-from sim.motor import (ESC_DRIVE, F_VOLTAGE_CLIPPED, M_CURRENT, M_SPEED, M_SUM_W, M_SUM_W2, M_VOLTAGE,
-                       compiled_esc_tick, esc_tick_params)
-from sim.noise import NoiseBuffer
-from sim.sensors_kernel import OUT_SIZE as SENSOR_OUT_SIZE
-from sim.sensors_kernel import pack_sensors, sensor_draws_per_call, sensors_update
-from sim.wind_kernel import aero_drag, pack_aero, pack_wind, wind_draws_per_call, wind_velocity
+from sim.motor import F_VOLTAGE_CLIPPED, M_CURRENT, M_SPEED, M_VOLTAGE
+
+from .compiled_plant import MOT_CURRENT_REF, MOT_OMEGA_REF, MOT_U, PackedPlant, plant_advance
 
 # numba caches a kernel by its own file's stamp only; the kernels compiled into _run_steps live in
 # these files, so a change to any of them must invalidate this file's cache too.
 refresh_cache_on_change(__file__, ("controllers/outer_loop_kernel.py", "controllers/px4_pid_kernel.py",
                                    "controllers/reference_kernel.py", "controllers/motor_loop.py",
-                                   "sim/plant_kernel.py", "sim/motor.py", "sim/sensors_kernel.py",
-                                   "sim/wind_kernel.py", "controllers/kernel_layout.py"))
-
-# The ESC tick and law are the simulator's and the firmware's own kernels (compiled there, on first use).
-_esc_tick = compiled_esc_tick() if JIT_ENABLED else None
-_law = _compiled_law_kernel() if JIT_ENABLED else None
+                                   "bridge/compiled_plant.py", "sim/plant_kernel.py", "sim/motor.py",
+                                   "sim/sensors_kernel.py", "sim/wind_kernel.py", "controllers/kernel_layout.py"))
 
 CTRL_OUTER, CTRL_PX4 = 0, 1
 
-# CFG: the loop's constants.
+# CFG: the loop's constants (the plant's are PackedPlant.G).
 (C_N, C_N_STD, C_N_TEL, C_HAS_DELTA, C_HAS_ESC_COLS, C_PERIOD_US, C_PHYS_US, C_N_STEPS, C_SPEED_LOOP, C_IDLE,
- C_OMEGA_MAX, C_WIND_MEASURED, C_SENSORS, C_N_SUB, C_DT_ESC, C_PERIOD_S, C_WIND_COL, C_CTRL, C_W_DRAWS,
- C_S_DRAWS) = range(20)
-C_MODEL_IDX = 20  # (6) telemetry index of model_acc_c
-C_DELTA = 26  # (14) plant then nominal K_m, B_m, J_m, kappa_tau, R, K_b, L
-C_SIZE = 40
+ C_WIND_MEASURED, C_PERIOD_S, C_WIND_COL, C_CTRL, C_W_DRAWS, C_S_DRAWS) = range(16)
+C_MODEL_IDX = 16  # (6) telemetry index of model_acc_c
+C_DELTA = 22  # (14) plant then nominal K_m, B_m, J_m, kappa_tau, R, K_b, L
+C_SIZE = 36
 # LS: the loop's own state between calls.
 L_K, L_HAVE_PENDING, L_STATUS = 0, 1, 2
 L_PREV_ACC = 3  # (6)
 L_PREV_V = 9  # (6)
 L_SIZE = 15
 RUNNING, COMPLETED, CRASHED = 0.0, 1.0, 2.0
-# MOT rows: ESC inputs u, speed reference, current reference.
-MOT_U, MOT_OMEGA_REF, MOT_CURRENT_REF = 0, 1, 2
-
-
-@kernel
-def _physics_step(CFG, PL, X, MOT, M, F, bat, prm, lawP, lawS, lawB, W, WS, wnoise, wcur, A, C, SS, snoise,
-                  scur, sout, K, y, R9, d6, wv3, V_cmd, w_start):
-    """``Simulator._physics_step`` (armed): wind, drag, ESC ticks, rigid body, ground, sensors."""
-    n = int(CFG[C_N])
-    t_us = int(X[PK.X_T_US])
-    x = X[PK.X_STATE:PK.X_STATE + 13]
-    wind_velocity(W, WS, t_us, x[0], x[1], x[2], wnoise, wcur, wv3)
-    PK.quat_to_rotation(x[6], x[7], x[8], x[9], R9)
-    aero_drag(A, x[3], x[4], x[5], R9, wv3[0], wv3[1], wv3[2], d6)
-    for j in range(3):
-        X[PK.X_WIND + j] = wv3[j]
-        X[PK.X_FAERO + j] = d6[j]
-        X[PK.X_TAERO + j] = d6[3 + j]
-    w_row = M[M_SPEED]
-    i_row = M[M_CURRENT]
-    for k in range(n):
-        w_start[k] = w_row[k]
-        M[M_SUM_W2, k] = 0.0
-        M[M_SUM_W, k] = 0.0
-    vbat = bat[0]
-    n_sub = int(CFG[C_N_SUB])
-    if CFG[C_SPEED_LOOP] != 0.0:
-        wr = MOT[MOT_OMEGA_REF]
-        om = CFG[C_OMEGA_MAX]
-        for k in range(n):
-            wr[k] = MOT[MOT_U, k] * om
-        dt = CFG[C_DT_ESC]
-        for _ in range(n_sub):
-            _law(lawP, lawS, lawB, wr, w_row, i_row, vbat, dt, V_cmd)
-            vbat = _esc_tick(V_cmd, M, F, prm, bat)
-        for k in range(n):
-            MOT[MOT_CURRENT_REF, k] = lawS[_S_CREF, k]
-    else:  # open loop: the duty times the battery voltage of each tick
-        for _ in range(n_sub):
-            for k in range(n):
-                V_cmd[k] = MOT[MOT_U, k] * bat[0]
-            vbat = _esc_tick(V_cmd, M, F, prm, bat)
-    X[PK.X_VBAT] = bat[0]
-    X[PK.X_IBAT] = bat[1]
-    PK.rigid_body_step(X, PL, n, M[M_SUM_W2], M[M_SUM_W], w_row, w_start, K, y)
-    t_new = t_us + int(CFG[C_PHYS_US])
-    X[PK.X_T_US] = t_new
-    if CFG[C_SENSORS] != 0.0:
-        d = X[PK.X_DERIV:PK.X_DERIV + 13]
-        sensors_update(C, SS, t_new, x[0:3], x[3:6], x[6:10], x[10:13], d[3:6], snoise, scur, sout)
-
-
-@kernel
-def _advance(duration_us, CFG, PL, X, MOT, M, F, bat, prm, lawP, lawS, lawB, W, WS, wnoise, wcur, A, C, SS,
-             snoise, scur, sout, K, y, R9, d6, wv3, V_cmd, w_start):
-    """``Simulator.advance``: whole physics steps; a crashed vehicle only lets time pass."""
-    phys = int(CFG[C_PHYS_US])
-    for _ in range(duration_us // phys):
-        if X[PK.X_CRASHED] != 0.0:
-            X[PK.X_T_US] = int(X[PK.X_T_US]) + phys
-            continue
-        _physics_step(CFG, PL, X, MOT, M, F, bat, prm, lawP, lawS, lawB, W, WS, wnoise, wcur, A, C, SS, snoise,
-                      scur, sout, K, y, R9, d6, wv3, V_cmd, w_start)
 
 
 @kernel
@@ -212,9 +141,9 @@ def _fill_row(row, CFG, X, MOT, M, F, bat, ref, cmd, tel, lawS, eul):
 
 
 @kernel
-def _run_steps(max_rows, CFG, PL, X, MOT, M, F, bat, prm, lawP, lawS, lawB, W, WS, wnoise, wcur, A, C, SS,
-               snoise, scur, sout, R, CP, CS, meas, ref, cmd, tel, LOGB, pend, row, LS, K, y, R9, d6, wv3, V_cmd,
-               w_start, eul):
+def _run_steps(max_rows, CFG, R, CP, CS, meas, ref, cmd, tel, LOGB, pend, row, LS, eul, G, PL, X, MOT, M, F, bat,
+               prm, prm_off, lawP, lawS, lawB, W, WS, wnoise, wcur, A, C, SS, snoise, scur, sout, acc, peul, K, y,
+               R9, d6, wv3, V_cmd, w_start):
     """Controller steps of run_inprocess until max_rows rows are finished, the noise runs low or the run ends.
 
     Finished rows go to LOGB[0:rows]; returns rows. LS[L_STATUS] says when the run has ended; the row in
@@ -290,18 +219,19 @@ def _run_steps(max_rows, CFG, PL, X, MOT, M, F, bat, prm, lawP, lawS, lawB, W, W
             v = 0.0 if not (v == v) or v < 0.0 else (1.0 if v > 1.0 else v)
             MOT[MOT_U, j] = idle + (1.0 - idle) * v
         if k == 0:  # the t = 0 row gets the wind of the step that starts at t = 0
-            _advance(phys_us, CFG, PL, X, MOT, M, F, bat, prm, lawP, lawS, lawB, W, WS, wnoise, wcur, A, C, SS,
-                     snoise, scur, sout, K, y, R9, d6, wv3, V_cmd, w_start)
+            plant_advance(phys_us, 0, 1, G, PL, X, MOT, M, F, bat, prm, prm_off, lawP, lawS, lawB, W, WS, wnoise,
+                          wcur, A, C, SS, snoise, scur, sout, acc, peul, K, y, R9, d6, wv3, V_cmd, w_start)
             for j in range(3):
                 pend[wc0 + j] = X[PK.X_WIND + j]
                 pend[wc0 + 3 + j] = X[PK.X_FAERO + j]
                 pend[wc0 + 6 + j] = X[PK.X_TAERO + j]
             if period_us > phys_us:
-                _advance(period_us - phys_us, CFG, PL, X, MOT, M, F, bat, prm, lawP, lawS, lawB, W, WS, wnoise,
-                         wcur, A, C, SS, snoise, scur, sout, K, y, R9, d6, wv3, V_cmd, w_start)
+                plant_advance(period_us - phys_us, 0, 1, G, PL, X, MOT, M, F, bat, prm, prm_off, lawP, lawS, lawB,
+                              W, WS, wnoise, wcur, A, C, SS, snoise, scur, sout, acc, peul, K, y, R9, d6, wv3,
+                              V_cmd, w_start)
         else:
-            _advance(period_us, CFG, PL, X, MOT, M, F, bat, prm, lawP, lawS, lawB, W, WS, wnoise, wcur, A, C, SS,
-                     snoise, scur, sout, K, y, R9, d6, wv3, V_cmd, w_start)
+            plant_advance(period_us, 0, 1, G, PL, X, MOT, M, F, bat, prm, prm_off, lawP, lawS, lawB, W, WS, wnoise,
+                          wcur, A, C, SS, snoise, scur, sout, acc, peul, K, y, R9, d6, wv3, V_cmd, w_start)
         LS[L_K] = k + 1
     return rows
 
@@ -321,49 +251,14 @@ class CompiledLoop:
         n = sim.n
         esc = sim.esc_law
         self.sim = sim
-        speed_loop = sim._speed_loop
-        if speed_loop and (esc is None or esc.compiled_step(sim._dt_esc) is None):
-            raise NotImplementedError("the ESC law has no compiled kernel")
-        if getattr(esc, "n", n) != n:
-            raise NotImplementedError("ESC law motor count differs from the airframe's")
-        name = scenario.controller.name
-        if name == "px4_pid":
+        self.plant = P = PackedPlant(sim)  # raises NotImplementedError for what the plant kernels lack
+        if scenario.controller.name == "px4_pid":
             kind = CTRL_PX4
             self.CP, self.CS = pack_px4_pid(controller)
         else:
             kind = CTRL_OUTER
             self.CP, self.CS = pack_outer_loop(controller)
         self.R = pack_reference(reference)
-        self.W, self.WS, wkind = pack_wind(sim.wind, (sim.physics_period_us,))
-        self.A = pack_aero(sim.aero)
-        self.wnoise = NoiseBuffer(sim.rng, wkind or "uniform")
-        if sim.sensors is not None:
-            self.C, self.SS = pack_sensors(sim.sensors)
-            self.snoise = NoiseBuffer(sim.sensors.rng, "normal")
-            s_draws = sensor_draws_per_call(self.C)
-        else:
-            self.C, self.SS = np.zeros(1), np.zeros(1)
-            self.snoise = NoiseBuffer(np.random.default_rng(0), "normal")
-            s_draws = 0
-        self.w_draws = wind_draws_per_call(self.W) if wkind else 0
-        self.s_draws = s_draws
-        self.PL = PK.pack_plant(sim)
-        self.X = PK.pack_state(sim)
-        self.M = np.zeros((5, n))
-        self.M[M_CURRENT] = sim._i
-        self.M[M_SPEED] = sim._w
-        self.M[M_VOLTAGE] = sim._V
-        self.F = np.zeros((2, n), dtype=np.bool_)
-        self.bat = np.array([sim._v_bat, sim._i_bat])
-        self.prm = esc_tick_params(sim.plant.motor, sim._kt, sim._dt_esc, sim._V_oc, sim._R_int, ESC_DRIVE)
-        if speed_loop:
-            self.lawP, self.lawS, self.lawB = esc._P, esc._S, esc._B
-        else:
-            self.lawP, self.lawS, self.lawB = np.zeros(26), np.zeros((20, n)), np.zeros((2, n), dtype=np.bool_)
-        self.MOT = np.zeros((3, n))
-        self.MOT[MOT_U] = sim._u
-        self.MOT[MOT_OMEGA_REF] = sim._omega_ref
-        self.MOT[MOT_CURRENT_REF] = sim._current_ref
         cfg = np.zeros(C_SIZE)
         rates = scenario.rates
         tel_names = tuple(controller.telemetry_names())
@@ -372,14 +267,12 @@ class CompiledLoop:
         cfg[C_HAS_ESC_COLS] = 1.0 if esc is not None else 0.0
         cfg[C_PERIOD_US], cfg[C_PHYS_US] = rates.controller_period_us, sim.physics_period_us
         cfg[C_N_STEPS] = scenario.duration_us // rates.controller_period_us
-        cfg[C_SPEED_LOOP], cfg[C_IDLE], cfg[C_OMEGA_MAX] = float(speed_loop), sim._idle, sim._omega_max
+        cfg[C_SPEED_LOOP], cfg[C_IDLE] = float(sim._speed_loop), sim._idle
         cfg[C_WIND_MEASURED] = 1.0 if scenario.controller.wind_measured else 0.0
-        cfg[C_SENSORS] = 1.0 if sim.sensors is not None else 0.0
-        cfg[C_N_SUB], cfg[C_DT_ESC] = sim._n_sub, sim._dt_esc
         cfg[C_PERIOD_S] = rates.controller_period_us * 1e-6
         cfg[C_WIND_COL] = columns.index("wind_vx_m_s")
         cfg[C_CTRL] = kind
-        cfg[C_W_DRAWS], cfg[C_S_DRAWS] = self.w_draws, self.s_draws
+        cfg[C_W_DRAWS], cfg[C_S_DRAWS] = P.w_draws, P.s_draws
         if model_idx:
             cfg[C_MODEL_IDX:C_MODEL_IDX + 6] = model_idx
         nom, pl = scenario.vehicle, scenario.plant
@@ -397,11 +290,7 @@ class CompiledLoop:
         self.pend = np.zeros(n_cols)
         self.row = np.zeros(n_cols)
         self.LS = np.zeros(L_SIZE)
-        self.scratch = (np.zeros((5, 13)), np.zeros(13), np.zeros(9), np.zeros(6), np.zeros(3), np.zeros(n),
-                        np.zeros(n), np.zeros(3))
-        self.sout = np.zeros(SENSOR_OUT_SIZE)
-        self.wcur = self.wnoise.cursor
-        self.scur = self.snoise.cursor
+        self.eul = np.zeros(3)
 
     @property
     def status(self) -> str:
@@ -410,11 +299,11 @@ class CompiledLoop:
 
     @property
     def t_us(self) -> int:
-        return int(self.X[PK.X_T_US])
+        return int(self.plant.X[PK.X_T_US])
 
     @property
     def crash_reason(self) -> str:
-        return PK.crash_reason(self.X, self.sim)
+        return PK.crash_reason(self.plant.X, self.sim)
 
     def compile(self) -> float:
         """Compile (or load from numba's disk cache) the loop's kernel without stepping; returns seconds."""
@@ -431,8 +320,7 @@ class CompiledLoop:
         steps_per_period = int(self.CFG[C_PERIOD_US]) // int(self.CFG[C_PHYS_US])
         phys_per_chunk = (chunk_rows + 1) * steps_per_period
         while self.LS[L_STATUS] == RUNNING:
-            self.wnoise.ensure(self.w_draws * phys_per_chunk)
-            self.snoise.ensure(self.s_draws * phys_per_chunk)
+            self.plant.ensure_noise(phys_per_chunk)
             rows = self.step_chunk(chunk_rows, LOGB)
             if rows:
                 log.write_rows(LOGB[:rows])
@@ -440,11 +328,8 @@ class CompiledLoop:
                 progress.update(self.t_us * 1e-6)
 
     def step_chunk(self, max_rows: int, LOGB: np.ndarray) -> int:
-        s = self.scratch
-        return _run_steps(max_rows, self.CFG, self.PL, self.X, self.MOT, self.M, self.F, self.bat, self.prm,
-                          self.lawP, self.lawS, self.lawB, self.W, self.WS, self.wnoise.buf, self.wcur, self.A,
-                          self.C, self.SS, self.snoise.buf, self.scur, self.sout, self.R, self.CP, self.CS,
-                          self.meas, self.ref, self.cmd, self.tel, LOGB, self.pend, self.row, self.LS, *s)
+        return _run_steps(max_rows, self.CFG, self.R, self.CP, self.CS, self.meas, self.ref, self.cmd, self.tel,
+                          LOGB, self.pend, self.row, self.LS, self.eul, *self.plant.args())
 
     @property
     def has_pending(self) -> bool:
