@@ -523,6 +523,50 @@ def step_costs(sc: Any, quick: bool) -> dict[str, float]:
     jit, py = _interleaved_us([lambda sim=sim: sim.advance(sim.physics_period_us) for sim in sims],
                               int(300 * scale))
     out["physics_step"], out["physics_step_python_esc"] = jit, py
+    out.update(_compiled_step_costs(sc, scale, meas, ref))
+    return out
+
+
+def _compiled_step_costs(sc: Any, scale: float, meas: Any, ref: Any) -> dict[str, float]:
+    """Per-call costs [us] of the compiled plant (one 1 ms physics step with sensors, called from Python,
+    bridge.compiled_plant) and the compiled controllers (called from Python; inside the compiled loop the
+    call itself costs nothing)."""
+    from sim.jit import JIT_ENABLED
+
+    if not JIT_ENABLED:
+        return {}
+    from controllers import kernel_layout as KL
+    from controllers.outer_loop_kernel import outer_loop_step, pack_outer_loop
+    from controllers.px4_pid_kernel import pack_px4_pid, px4_pid_step
+
+    from .mavlink.plant import CompiledPlant
+    from .runner import build_controller, build_simulator, with_controller
+
+    out: dict[str, float] = {}
+    plant = CompiledPlant(build_simulator(sc))
+    n = plant.n
+    plant.set_actuators(np.full(n, sc.vehicle.airframe.hover_rotor_speed_rad_s / sc.plant.motor.omega_max_rad_s))
+    plant.advance(20 * plant.physics_period_us)
+    out["physics_step_compiled"] = _per_call_us(lambda: plant.advance(plant.physics_period_us), int(2000 * scale), 3)
+    m = np.zeros(KL.MEAS_SIZE + n)
+    m[KL.M_POS:KL.M_POS + 3] = meas.position_m
+    m[KL.M_HAS_ROTOR] = 1.0
+    m[KL.M_ROTOR:KL.M_ROTOR + n] = meas.rotor_speed_rad_s
+    r = np.zeros(KL.REF_SIZE)
+    r[KL.R_POS:KL.R_POS + 3] = ref.position_m
+    cmd = np.zeros(KL.cmd_size(n))
+    for name, pack, step in (("robust", pack_outer_loop, outer_loop_step), ("px4_pid", pack_px4_pid, px4_pid_step)):
+        ctl = build_controller(with_controller(sc, name))
+        ctl.reset()
+        P, S = pack(ctl)
+        tel = np.zeros(len(ctl.telemetry_names()))
+        t = [0.0]
+
+        def call(P=P, S=S, tel=tel, t=t, step=step) -> None:
+            t[0] += 1e-3
+            step(P, S, m, r, t[0], cmd, tel)
+
+        out[f"controller_step_compiled_{name}"] = _per_call_us(call, int(2000 * scale), 3)
     return out
 
 
@@ -657,6 +701,9 @@ def run_bench(*, quick: bool = False, scenario: str = "scenarios/paper_simulink.
     plant_rtf = sc.rates.physics_period_us / steps["physics_step"]
     ref["quadlink_plant_real_time_factor"] = plant_rtf
     ref["plant_speedup"] = plant_rtf / ref["solve_ivp_real_time_factor"]
+    if steps.get("physics_step_compiled"):
+        ref["compiled_plant_real_time_factor"] = sc.rates.physics_period_us / steps["physics_step_compiled"]
+        ref["compiled_plant_speedup"] = ref["compiled_plant_real_time_factor"] / ref["solve_ivp_real_time_factor"]
     ref["inprocess_speedup"] = inproc["real_time_factor"] / ref["solve_ivp_real_time_factor"]
     res["reference"] = ref
 
@@ -722,6 +769,10 @@ def table_rows(r: dict[str, Any]) -> list[tuple[str, str, str]]:
         ("quadlink plant alone (physics step)", _fmt(ref["quadlink_plant_real_time_factor"], "x RT", 1),
          f"{ref['plant_speedup']:.1f}x the solve_ivp reference"),
     ]
+    if "compiled_plant_real_time_factor" in ref:
+        rows.append(("quadlink plant alone, compiled (bridge.compiled_plant)",
+                     _fmt(ref["compiled_plant_real_time_factor"], "x RT", 0),
+                     f"{ref['compiled_plant_speedup']:.0f}x the solve_ivp reference"))
     rows.append(("in-process, Python objects (reference loop)", _fmt(ip["real_time_factor_python_loop"], "x RT", 2),
                  f"the compiled loop is {ip['real_time_factor'] / ip['real_time_factor_python_loop']:.0f}x faster"))
     if "real_time_factor_python_esc" in ip:
@@ -747,6 +798,20 @@ def table_rows(r: dict[str, Any]) -> list[tuple[str, str, str]]:
          f"{st['esc_step_python'] / st['esc_step']:.1f}x faster than Python ({st['esc_step_python']:.1f} us)"),
         ("controller step, robust", _fmt(st["controller_step"], " us"),
          f"nominal {st['controller_step_nominal']:.1f} us, px4_pid {st['controller_step_px4_pid']:.1f} us"),
+    ]
+    if "physics_step_compiled" in st:
+        rows += [
+            ("physics step, compiled plant (1 ms, sensors)", _fmt(st["physics_step_compiled"], " us", 2),
+             f"{st['physics_step'] / st['physics_step_compiled']:.0f}x faster than Simulator.advance"),
+            ("controller step compiled, robust / px4_pid", f"{st['controller_step_compiled_robust']:.2f} / "
+             f"{st['controller_step_compiled_px4_pid']:.2f} us",
+             f"{st['controller_step'] / st['controller_step_compiled_robust']:.0f}x / "
+             f"{st['controller_step_px4_pid'] / st['controller_step_compiled_px4_pid']:.0f}x faster than Python"),
+        ]
+    if ip.get("loop_wall_s") and ip.get("sim_s"):
+        rows.append(("compiled loop, per 1 ms controller step", _fmt(1e3 * ip["loop_wall_s"] / ip["sim_s"], " us", 2),
+                     "reference, controller, 8 ESC ticks, rigid body, wind, sensors and the log row"))
+    rows += [
         ("rigid-body RK4 (sim.dynamics)", _fmt(st["rigid_body_rk4"], " us"),
          f"{st['rigid_body_rk4_numpy'] / st['rigid_body_rk4']:.1f}x faster than numpy"),
         ("loopback round trip, UDP 64 B", _fmt(sl["udp_round_trip_us"], " us"), f"p99 {sl['udp_round_trip_us_p99']:.1f} us"),
