@@ -41,12 +41,15 @@ from sim.motor import F_VOLTAGE_CLIPPED, M_CURRENT, M_SPEED, M_VOLTAGE
 
 from .compiled_plant import MOT_CURRENT_REF, MOT_OMEGA_REF, MOT_U, PackedPlant, plant_advance
 
-# numba caches a kernel by its own file's stamp only; the kernels compiled into _run_steps live in
-# these files, so a change to any of them must invalidate this file's cache too.
-refresh_cache_on_change(__file__, ("controllers/outer_loop_kernel.py", "controllers/px4_pid_kernel.py",
-                                   "controllers/reference_kernel.py", "controllers/motor_loop.py",
-                                   "bridge/compiled_plant.py", "sim/plant_kernel.py", "sim/motor.py",
-                                   "sim/sensors_kernel.py", "sim/wind_kernel.py", "controllers/kernel_layout.py"))
+# numba caches a kernel by its own file's stamp only, and _run_steps carries the code of every kernel it
+# calls, with the constants those took from their own sources: all of them (transitively) are listed here.
+refresh_cache_on_change(__file__, (
+    "controllers/outer_loop_kernel.py", "controllers/outer_loop.py", "controllers/differentiators.py",
+    "controllers/estimators.py", "controllers/allocation.py", "controllers/px4_pid_kernel.py",
+    "controllers/px4_pid.py", "controllers/px4_mixer.py", "controllers/reference_kernel.py",
+    "controllers/reference.py", "controllers/kernel_layout.py", "controllers/motor_loop.py",
+    "bridge/compiled_plant.py", "sim/plant_kernel.py", "sim/motor.py", "sim/sensors_kernel.py", "sim/sensors.py",
+    "sim/wind_kernel.py", "sim/wind.py"))
 
 CTRL_OUTER, CTRL_PX4 = 0, 1
 
@@ -60,7 +63,8 @@ C_SIZE = 36
 L_K, L_HAVE_PENDING, L_STATUS = 0, 1, 2
 L_PREV_ACC = 3  # (6)
 L_PREV_V = 9  # (6)
-L_SIZE = 15
+L_BUFFERED = 15  # rows in LOGB not yet written to the log
+L_SIZE = 16
 RUNNING, COMPLETED, CRASHED = 0.0, 1.0, 2.0
 
 
@@ -199,6 +203,7 @@ def _run_steps(max_rows, CFG, R, CP, CS, meas, ref, cmd, tel, LOGB, pend, row, L
             for j in range(n_cols):
                 LOGB[rows, j] = pend[j]
             rows += 1
+            LS[L_BUFFERED] = rows
         _fill_row(row, CFG, X, MOT, M, F, bat, ref, cmd, tel, lawS, eul)
         if has_delta:
             for j in range(6):
@@ -319,15 +324,24 @@ class CompiledLoop:
         LOGB = np.zeros((chunk_rows, self.n_cols))
         steps_per_period = int(self.CFG[C_PERIOD_US]) // int(self.CFG[C_PHYS_US])
         phys_per_chunk = (chunk_rows + 1) * steps_per_period
-        while self.LS[L_STATUS] == RUNNING:
-            self.plant.ensure_noise(phys_per_chunk)
-            rows = self.step_chunk(chunk_rows, LOGB)
-            if rows:
-                log.write_rows(LOGB[:rows])
-            if progress is not None:
-                progress.update(self.t_us * 1e-6)
+        try:
+            while self.LS[L_STATUS] == RUNNING:
+                self.plant.ensure_noise(phys_per_chunk)
+                self.step_chunk(chunk_rows, LOGB)
+                self._flush(log, LOGB)
+                self.plant.check_wind()
+                if progress is not None:
+                    progress.update(self.t_us * 1e-6)
+        finally:
+            self._flush(log, LOGB)  # rows a Ctrl-C caught between the kernel's return and their write
+
+    def _flush(self, log, LOGB: np.ndarray) -> None:
+        n, self.LS[L_BUFFERED] = int(self.LS[L_BUFFERED]), 0.0
+        if n:
+            log.write_rows(LOGB[:n])
 
     def step_chunk(self, max_rows: int, LOGB: np.ndarray) -> int:
+        """At most ``max_rows`` finished rows into LOGB (also counted in LS[L_BUFFERED]); returns their number."""
         return _run_steps(max_rows, self.CFG, self.R, self.CP, self.CS, self.meas, self.ref, self.cmd, self.tel,
                           LOGB, self.pend, self.row, self.LS, self.eul, *self.plant.args())
 

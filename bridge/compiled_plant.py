@@ -27,18 +27,19 @@ import numpy as np
 from sim.jit import JIT_ENABLED, kernel, refresh_cache_on_change
 
 if JIT_ENABLED:
-    from controllers.motor_loop import _S_CREF, _compiled_law_kernel
+    from controllers.motor_loop import _P_SIZE, _S_CREF, _S_SIZE, _compiled_law_kernel
     from sim import plant_kernel as PK
     from sim.motor import (DISARMED_OUTPUT, ESC_DRIVE, M_CURRENT, M_SPEED, M_SUM_W, M_SUM_W2, M_VOLTAGE,
                            compiled_esc_tick, esc_tick_params)
     from sim.noise import NoiseBuffer
     from sim.sensors_kernel import O_N_GPS, O_N_IMU, OUT_SIZE, pack_sensors, sensor_draws_per_call, sensors_update
-    from sim.wind_kernel import aero_drag, pack_aero, pack_wind, wind_draws_per_call, wind_velocity
+    from sim.wind_kernel import (WIND_ERR_BACKWARDS, WS_ERROR, aero_drag, pack_aero, pack_wind, wind_draws_per_call,
+                                 wind_velocity)
 
     # numba caches plant_advance by this file's stamp only: a change in the kernels it compiles in must
     # invalidate it too (sim.jit.refresh_cache_on_change).
     refresh_cache_on_change(__file__, ("controllers/motor_loop.py", "sim/plant_kernel.py", "sim/motor.py",
-                                       "sim/sensors_kernel.py", "sim/wind_kernel.py"))
+                                       "sim/sensors_kernel.py", "sim/sensors.py", "sim/wind_kernel.py", "sim/wind.py"))
     _esc_tick = compiled_esc_tick()
     _law = _compiled_law_kernel()
     _X_T_US, _X_STATE, _X_DERIV = PK.X_T_US, PK.X_STATE, PK.X_DERIV
@@ -54,7 +55,7 @@ G_SIZE = 7
 # MOT rows: ESC inputs u, speed reference, current reference.
 MOT_U, MOT_OMEGA_REF, MOT_CURRENT_REF = 0, 1, 2
 # acc: samples of each sensor produced over one advance (imu, baro, mag, gps), as sout's counts.
-_N_ACC = 4
+_N_ACC = O_N_GPS + 1 - O_N_IMU if JIT_ENABLED else 4
 
 
 def plant_advance(duration_us, t0_us, armed, G, PL, X, MOT, M, F, bat, prm, prm_off, lawP, lawS, lawB, W, WS,
@@ -183,7 +184,8 @@ class PackedPlant:
         if speed_loop:  # the law object's own arrays: its state is the kernel's
             self.lawP, self.lawS, self.lawB = esc._P, esc._S, esc._B
         else:
-            self.lawP, self.lawS, self.lawB = np.zeros(26), np.zeros((20, n)), np.zeros((2, n), dtype=np.bool_)
+            self.lawP, self.lawS, self.lawB = (np.zeros(_P_SIZE), np.zeros((_S_SIZE, n)),
+                                               np.zeros((2, n), dtype=np.bool_))  # unused: open loop
         self.MOT = np.zeros((3, n))
         self.MOT[MOT_U] = sim._u
         self.MOT[MOT_OMEGA_REF] = sim._omega_ref
@@ -208,6 +210,14 @@ class PackedPlant:
         if self.s_draws:
             self.snoise.ensure(self.s_draws * physics_steps)
         return self.wnoise.buf is not bufs[0] or self.snoise.buf is not bufs[1]
+
+    def check_wind(self) -> None:
+        """Raise what the Python wind model would have raised (the kernel wrote NaN wind and a code instead)."""
+        code = self.WS[WS_ERROR]
+        if code == WIND_ERR_BACKWARDS:
+            raise ValueError("wind: time went backwards (the wind model needs increasing times)")
+        if code != 0.0:
+            raise NotImplementedError("wind: a physics step the compiled Dryden filter was not packed for")
 
     def args(self) -> tuple:
         """``plant_advance``'s arguments after (duration_us, t0_us, armed)."""

@@ -220,18 +220,20 @@ def run_inprocess(scenario: Scenario, out_dir: str | os.PathLike[str] | None = N
             from .compiled_loop import CompiledLoop
 
             fast = CompiledLoop(scenario, sim, controller, reference, columns, n_std, bool(delta_cols), model_idx)
-            loop_note = "compiled"
             if bar.enabled:
                 sys.stderr.write("loading the compiled loop (the first run on a machine compiles it: ~30 s)\r")
                 sys.stderr.flush()
             compile_s = fast.compile()  # outside the timed loop: the real-time factor is the loop's own
+            loop_note = "compiled"
             if bar.enabled and compile_s > 2.0:
                 sys.stderr.write(f"\ncompiled the closed loop in {compile_s:.0f} s (cached for the next runs)\n")
-        except NotImplementedError as exc:
+        except Exception as exc:  # noqa: BLE001 - not covered, or numba unusable here: fly the Python objects
             if compiled:
                 log.close()
                 raise
-            loop_note = f"python (compiled loop unavailable: {exc})"
+            fast = None
+            why = str(exc) if isinstance(exc, NotImplementedError) else f"{type(exc).__name__}: {exc}"
+            loop_note = f"python (compiled loop unavailable: {why})"
     wall0 = time.perf_counter()
     try:
         if fast is not None:

@@ -78,21 +78,19 @@ when a compiled law is built. The simulator runs a compiled law through
 from __future__ import annotations
 
 import functools
-import importlib.util
 import math
-import os
 from dataclasses import dataclass, fields
 from typing import Callable
 
 import numpy as np
 
+from sim.jit import JIT_ENABLED as _JIT_ENABLED
 from sim.params import ParamError, VehicleParams, require_positive
 
-# The one switch for every compiled kernel (the simulator uses its compiled ESC
-# tick only with a law that offers ``compiled_step``): QUADLINK_NO_JIT=1 runs
-# everything in plain Python, e.g. to debug or to check the kernels' results.
-JIT_ENABLED: bool = (os.environ.get("QUADLINK_NO_JIT", "").strip().lower() in ("", "0", "false", "no")
-                     and importlib.util.find_spec("numba") is not None)
+# The one switch for every compiled kernel (sim.jit; the simulator uses its compiled ESC tick only
+# with a law that offers ``compiled_step``): QUADLINK_NO_JIT=1 runs everything in plain Python.
+# A module attribute here too, so that a caller may switch this law off alone (bridge.bench).
+JIT_ENABLED: bool = _JIT_ENABLED
 
 
 @dataclass(frozen=True)

@@ -38,7 +38,12 @@ import math
 
 import numpy as np
 
-from sim.jit import kernel
+from sim.jit import kernel, refresh_cache_on_change
+
+# numba freezes the constants a kernel takes from other files; a change there must recompile it (sim.jit).
+refresh_cache_on_change(__file__, ("controllers/kernel_layout.py", "controllers/outer_loop.py",
+                                   "controllers/differentiators.py", "controllers/estimators.py",
+                                   "controllers/allocation.py"))
 
 from .allocation import Allocator
 from .differentiators import FilteredDifferentiator, LevantDifferentiator

@@ -30,12 +30,10 @@ Python's ``min``/``max`` (first argument kept unless the second is strictly
 smaller/larger), ``np.clip``, ``np.minimum``/``np.maximum`` are reproduced
 with their NaN behaviour (``_pmin``, ``_pmax``, ``_clip``).
 
-Measured (tests/test_px4_pid_kernel.py): bit-identical to the class on every
-step of closed-loop scenario flights and of random/saturating sequences, for
-every configuration; a plain ``a0 b0 + a1 b1 + a2 b2`` in ``_dot3`` instead
-breaks even the 1e-12 tolerance on saturating inputs (branches flip). Cost
-(timeit, idle machine): 1.1 us per call from Python, ~0.5 us inside a compiled
-loop, against 127 us for ``step`` + ``telemetry`` of the class.
+Bit-identical to the class on every step of closed-loop scenario flights and
+of random/saturating sequences, for every configuration
+(tests/test_px4_pid_kernel.py); a plain ``a0 b0 + a1 b1 + a2 b2`` in ``_dot3``
+instead breaks even a 1e-12 tolerance on saturating inputs (branches flip).
 """
 
 from __future__ import annotations
@@ -46,7 +44,10 @@ from fractions import Fraction
 
 import numpy as np
 
-from sim.jit import JIT_ENABLED, kernel
+from sim.jit import JIT_ENABLED, kernel, refresh_cache_on_change
+
+# numba freezes the constants a kernel takes from other files; a change there must recompile it (sim.jit).
+refresh_cache_on_change(__file__, ("controllers/kernel_layout.py", "controllers/px4_pid.py", "controllers/px4_mixer.py"))
 
 from .kernel_layout import (M_EUL, M_POS, M_RATES, M_VEL, R_ACC, R_POS, R_VEL, R_YAW, R_YAW_RATE, cmd_omega_ref,
                             cmd_saturated, cmd_size, cmd_u, cmd_U)
@@ -396,6 +397,10 @@ def _s_size(n: int) -> int:
 
 
 TELEMETRY_SIZE = len(Px4PidController._TELEMETRY)
+# px4_pid_step writes the telemetry by position: a changed list must change the kernel too.
+_TEL_AT = {0: "px4_vel_sp_x", 9: "px4_q_sp_w", 16: "px4_rate_sp_p", 23: "px4_vel_int_x", 29: "px4_mixer_saturation"}
+if TELEMETRY_SIZE != 30 or any(Px4PidController._TELEMETRY[i] != name for i, name in _TEL_AT.items()):
+    raise ImportError("controllers.px4_pid telemetry changed: update px4_pid_kernel's telemetry writes")
 
 
 def pack_px4_pid(controller: Px4PidController) -> tuple[np.ndarray, np.ndarray]:

@@ -13,9 +13,7 @@ sample formulas, operand for operand). Two interpreter details are
 reproduced: ``sum(P)`` of the step profile is plain left-to-right addition on
 CPython 3.11 and Neumaier-compensated from 3.12 on (``_SUM_NEUMAIER``), and
 ``a ** 3`` is libm's ``pow`` (``math.pow`` here, not repeated products).
-Measured bit-identical on every type and option (tests/test_reference_kernel.py).
-Cost: 0.35-0.45 us per call from Python, 0.03-0.05 us inside a compiled loop,
-against 1.6-2.4 us for ``sample``.
+Bit-identical on every type and option (tests/test_reference_kernel.py).
 
 TimedWaypoints keeps a cached segment index, which only speeds its search up:
 the kernel has no state and finds the segment by ``bisect_right``'s binary
@@ -29,7 +27,10 @@ import sys
 
 import numpy as np
 
-from sim.jit import kernel
+from sim.jit import kernel, refresh_cache_on_change
+
+# numba freezes the constants a kernel takes from other files; a change there must recompile it (sim.jit).
+refresh_cache_on_change(__file__, ("controllers/kernel_layout.py", "controllers/reference.py"))
 
 from .kernel_layout import R_ACC, R_JERK, R_POS, R_VEL, R_YAW, R_YAW_ACC, R_YAW_RATE
 from .reference import Circle, MinimumJerk, Step, TimedWaypoints

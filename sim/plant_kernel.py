@@ -84,12 +84,14 @@ def pack_state(sim) -> np.ndarray:
 
 def crash_reason(X: np.ndarray, sim) -> str:
     """The Simulator's crash message for X's crash code ('' when none)."""
+    from .simulator import impact_message, tilt_message
+
     g = sim.config.ground
     code, v = X[X_CRASH_CODE], float(X[X_CRASH_VALUE])
     if code == CRASH_IMPACT:
-        return f"ground impact at {v:.2f} m/s (limit {g.crash_speed_m_s} m/s)"
+        return impact_message(v, g)
     if code == CRASH_TILT:
-        return f"tilt {v:.0f} deg beyond {g.max_tilt_deg} deg"
+        return tilt_message(v, g)
     return ""
 
 

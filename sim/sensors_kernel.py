@@ -29,7 +29,10 @@ import math
 
 import numpy as np
 
-from .jit import kernel
+from .jit import kernel, refresh_cache_on_change
+
+# numba freezes the constants a kernel takes from other files; a change there must recompile it (sim.jit).
+refresh_cache_on_change(__file__, ("sim/sensors.py",))
 from .sensors import ISA_EXPONENT, ISA_K_PER_M, ISA_LAPSE_K_PER_M, ISA_P0_PA, ISA_T0_C, NEVER, SensorSuite
 
 # ---------------------------------------------------------------- C layout (parameters)

@@ -55,6 +55,16 @@ class WindModel(Protocol):
     def velocity(self, t_us: int, position_m: np.ndarray) -> np.ndarray: ...
 
 
+def impact_message(speed_m_s: float, ground: Any) -> str:
+    """The crash reason of a ground impact (also the compiled plant's, sim.plant_kernel)."""
+    return f"ground impact at {speed_m_s:.2f} m/s (limit {ground.crash_speed_m_s} m/s)"
+
+
+def tilt_message(tilt_deg: float, ground: Any) -> str:
+    """The crash reason of a tilt past the limit (also the compiled plant's)."""
+    return f"tilt {tilt_deg:.0f} deg beyond {ground.max_tilt_deg} deg"
+
+
 def _vec(n: int) -> np.ndarray:
     return np.zeros(n)
 
@@ -410,7 +420,7 @@ class Simulator:
         if g.enabled and x[2] < 0.0:
             impact = -x[5]
             if impact > g.crash_speed_m_s:
-                self._crash(f"ground impact at {impact:.2f} m/s (limit {g.crash_speed_m_s} m/s)")
+                self._crash(impact_message(impact, g))
             x[2] = 0.0
             x[3] = x[4] = x[5] = 0.0
             x[10] = x[11] = x[12] = 0.0
@@ -422,7 +432,7 @@ class Simulator:
         bz = 1.0 - 2.0 * (x[7] * x[7] + x[8] * x[8])
         if not self._crashed and bz < self._cos_max_tilt:
             tilt = math.degrees(math.acos(max(-1.0, min(1.0, bz))))
-            self._crash(f"tilt {tilt:.0f} deg beyond {g.max_tilt_deg} deg")
+            self._crash(tilt_message(tilt, g))
 
     def _crash(self, reason: str) -> None:
         self._crashed, self._crash_reason = True, reason

@@ -32,7 +32,10 @@ from typing import Sequence
 
 import numpy as np
 
-from .jit import kernel
+from .jit import kernel, refresh_cache_on_change
+
+# numba freezes the constants a kernel takes from other files; a change there must recompile it (sim.jit).
+refresh_cache_on_change(__file__, ("sim/wind.py",))
 from .wind import AeroParams, ConstantWind, Dryden, NoWind, PaperGust
 
 # ---------------------------------------------------------------- W layout (parameters)

@@ -112,3 +112,29 @@ def test_a_chunked_run_equals_one_long_chunk(tmp_path):
     finally:
         compiled_loop.CompiledLoop.run = orig
     assert (a.out_dir / "log.f64").read_bytes() == (b.out_dir / "log.f64").read_bytes()
+
+
+def test_ctrl_c_between_chunks_keeps_every_row_flown(tmp_path, monkeypatch):
+    """An interrupt that lands after a chunk was flown but before it was written loses none of its rows."""
+    from bridge import compiled_loop
+
+    orig_step = compiled_loop.CompiledLoop.step_chunk
+    calls = [0]
+
+    def step_then_interrupt(self, max_rows, LOGB):
+        rows = orig_step(self, max_rows, LOGB)
+        calls[0] += max_rows > 0  # not the compile-only call
+        if calls[0] == 3:
+            raise KeyboardInterrupt
+        return rows
+
+    orig_run = compiled_loop.CompiledLoop.run
+    monkeypatch.setattr(compiled_loop.CompiledLoop, "run",
+                        lambda self, log, progress=None: orig_run(self, log, progress, chunk_rows=100))
+    monkeypatch.setattr(compiled_loop.CompiledLoop, "step_chunk", step_then_interrupt)
+    sc = load_scenario(SCEN / "paper_simulink.yaml", ["duration_s=2"])
+    res = run_inprocess(sc, tmp_path / "r", progress=False, write_report=False, compiled=True)
+    assert res.summary["status"] == "interrupted" and res.exit_code == 130
+    t = read_log(tmp_path / "r" / "log.f64")["t_s"]
+    assert len(t) == 301  # three chunks of 100 rows, then the pending row
+    assert np.allclose(np.diff(t), 1e-3)

@@ -1,13 +1,12 @@
 """The simulator program's plant on compiled kernels: one numba call per HIL step.
 
 How it works. ``quadlink sim`` steps a ``sim.simulator.Simulator`` by one HIL
-step per autopilot answer. In Python that step (4 physics steps against PX4:
+step per autopilot answer; in Python that step (4 physics steps against PX4:
 wind, drag, 32 ESC ticks of the law and the motors, the rigid body, the
-sensors) cost ~300 us of the ~370 us the simulator program spent per step
-(docs/architecture.md). ``CompiledPlant`` wraps the same Simulator, packs
-its plant (bridge.compiled_plant.PackedPlant, the arrays the in-process
-compiled loop flies too) and runs a whole ``advance`` in one
-``plant_advance`` call: armed or disarmed ESCs, open loop or speed loop, and
+sensors) was most of the program's time per step (docs/px4.md).
+``CompiledPlant`` wraps the same Simulator, packs its plant
+(bridge.compiled_plant.PackedPlant, the arrays the in-process compiled loop
+flies too) and runs a whole ``advance`` in one ``plant_advance`` call: armed or disarmed ESCs, open loop or speed loop, and
 the take-off wind clock (``sim_server.TakeoffClockWind``: calm air until the
 first armed thrust, then ``wind(t - t0)``), bit-identical to the Python path.
 
@@ -55,7 +54,6 @@ class CompiledPlant:
     def __init__(self, sim: Any) -> None:
         if not JIT_ENABLED:
             raise NotImplementedError("numba is off (QUADLINK_NO_JIT=1 or numba missing)")
-        from sim.sensors import SensorSuite  # noqa: F401  (the kernels' types)
         from .sim_server import TakeoffClockWind
 
         self.sim = sim
@@ -135,7 +133,6 @@ class CompiledPlant:
         if duration_us % phys:
             raise ValueError(f"advance({duration_us}) is not a multiple of the physics period {phys} us")
         steps = duration_us // phys
-        t0 = -1
         if self._start_us is not None:
             s = self._start_us()
             t0 = -1 if s is None else int(s)
@@ -178,5 +175,8 @@ def compiled_plant(sim: Any) -> CompiledPlant | None:
         return None
     try:
         return CompiledPlant(sim)
-    except (NotImplementedError, TypeError, ValueError):
+    except (NotImplementedError, TypeError, ValueError) as exc:
+        import sys
+
+        sys.stderr.write(f"quadlink sim: physics in Python (the compiled plant does not cover this: {exc})\n")
         return None
