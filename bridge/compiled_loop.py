@@ -250,7 +250,7 @@ class CompiledLoop:
     """
 
     def __init__(self, scenario, sim, controller, reference, columns: list[str], n_std: int,
-                 delta_cols: bool, model_idx: list[int] | None) -> None:
+                 delta_cols: bool, model_idx: list[int] | None, deltas) -> None:
         if not JIT_ENABLED:
             raise NotImplementedError("numba is off (QUADLINK_NO_JIT=1 or numba missing)")
         n = sim.n
@@ -280,11 +280,9 @@ class CompiledLoop:
         cfg[C_W_DRAWS], cfg[C_S_DRAWS] = P.w_draws, P.s_draws
         if model_idx:
             cfg[C_MODEL_IDX:C_MODEL_IDX + 6] = model_idx
-        nom, pl = scenario.vehicle, scenario.plant
-        for off, v in ((0, pl), (7, nom)):
-            m = v.motor
-            cfg[C_DELTA + off:C_DELTA + off + 7] = (m.K_m_N_m_A, m.B_m_N_m_s_rad, m.J_m_kg_m2, v.airframe.kappa_tau,
-                                                    m.R_ohm, m.K_b_V_s_rad, m.L_H)
+        for off, m, kt in ((0, deltas.pl_m, deltas.pl_kt), (7, deltas.nom_m, deltas.nom_kt)):  # runner._DeltaModel's
+            cfg[C_DELTA + off:C_DELTA + off + 7] = (m.K_m_N_m_A, m.B_m_N_m_s_rad, m.J_m_kg_m2, kt, m.R_ohm,
+                                                    m.K_b_V_s_rad, m.L_H)
         self.CFG = cfg
         n_cols = len(columns)
         self.n_cols = n_cols

@@ -219,7 +219,8 @@ def run_inprocess(scenario: Scenario, out_dir: str | os.PathLike[str] | None = N
         try:
             from .compiled_loop import CompiledLoop
 
-            fast = CompiledLoop(scenario, sim, controller, reference, columns, n_std, bool(delta_cols), model_idx)
+            fast = CompiledLoop(scenario, sim, controller, reference, columns, n_std, bool(delta_cols), model_idx,
+                                deltas)
             if bar.enabled:
                 sys.stderr.write("loading the compiled loop (the first run on a machine compiles it: ~30 s)\r")
                 sys.stderr.flush()

@@ -5,8 +5,8 @@ functions over float64 arrays and scalars in numba's nopython subset. With
 numba installed they are compiled on first call and cached on disk
 (``cache=True``: the cost is paid once per machine and source version);
 ``QUADLINK_NO_JIT=1`` leaves them plain Python, e.g. to debug them or to check
-their results. Only the kernel modules import this (and so numba): the
-protocol endpoints never pay numba's import.
+their results. numba itself is imported by the first ``@kernel`` (a kernel
+module's import), never by this module alone.
 """
 
 from __future__ import annotations
