@@ -163,7 +163,7 @@ __all__ = [
     "MODE_CODES", "PX4_MAIN_OFFBOARD", "PX4_MAIN_AUTO", "PX4_SUB_LOITER", "PX4_SUB_LAND", "PX4_SUB_TAKEOFF",
     "FORCE_MAGIC", "DEFAULT_ONBOARD_RATES_HZ", "DEFAULT_NORMAL_RATES_HZ",
     "MAX_SETPOINT_POSITION_M", "MAX_SETPOINT_SPEED_M_S", "MAX_SETPOINT_RATE_RAD_S", "MAX_ALTITUDE_M",
-    "MAX_INTERVAL_US", "MAX_TIME_US", "MAX_HIL_JUMP_US", "READ_ONLY_COMMANDS",
+    "MAX_INTERVAL_US", "MAX_TIME_US", "MAX_HIL_JUMP_US", "READ_ONLY_COMMANDS", "warm_up_compiled_baseline",
 ]
 
 # ----------------------------------------------------------------------------- PX4 modes
@@ -224,6 +224,15 @@ MSG_IDS: dict[str, int] = {
 }
 _NAME_OF = {v: k for k, v in MSG_IDS.items()}
 _ID_ODOMETRY = m.MAVLINK_MSG_ID_ODOMETRY
+# what the per-step messages are packed with (send_fields)
+_ODOMETRY = m.MAVLink_odometry_message
+_EXTENDED_SYS_STATE = m.MAVLink_extended_sys_state_message
+_HIL_ACTUATOR_CONTROLS = m.MAVLink_hil_actuator_controls_message
+_FRAME_LOCAL_NED, _FRAME_BODY_FRD = m.MAV_FRAME_LOCAL_NED, m.MAV_FRAME_BODY_FRD
+_NAN21 = (float("nan"),) + (0.0,) * 20  # covariance unknown (MAVLink: NaN in the first element)
+_ZERO12 = (0.0,) * 12  # HIL_ACTUATOR_CONTROLS.controls[4:16]
+_MODE_DISARMED = m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+_MODE_ARMED = m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | m.MAV_MODE_FLAG_SAFETY_ARMED
 _DEFAULT_STEP_US = 4000  # PX4 SITL's 250 Hz, until the simulator's own step is known
 
 # PX4 v1.13's "onboard" (companion, 14540) and "normal" (GCS, 14550) stream sets, approximately.
@@ -423,6 +432,11 @@ class _ApiLink:
 
     def send(self, msg: Any) -> None:
         self.out.append(self.conn.send(msg))
+
+    def send_fields(self, cls: Any, *fields: Any) -> None:
+        """``send(cls(...))`` without the message object (core.send_fields: the same bytes), for the
+        messages sent every HIL step."""
+        self.out.append(self.conn.send_fields(cls, *fields))
 
 
 def _interval_us(rate_hz: float) -> int:
@@ -894,12 +908,13 @@ class MockAutopilot:
             self._u[:] = 0.0
         else:
             self._u[:] = u
-        controls = [0.0] * 16
-        for i in range(4):
-            controls[i] = float(self._u[i])
-        mode = m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (m.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
-        T = self._step_T
-        self._hil_send(m.MAVLink_hil_actuator_controls_message(T, controls, mode, 1 if self.config.lockstep else 0))
+        uu = self._u
+        mode = _MODE_ARMED if self.armed else _MODE_DISARMED
+        # packed straight into the wire layout (time_usec, flags, controls[16], mode): the bytes of
+        # send(MAVLink_hil_actuator_controls_message(T, controls, mode, flags)), tests/test_lean_endpoints.py
+        self._hil_out.append(self.hil.send_fields(
+            _HIL_ACTUATOR_CONTROLS, self._step_T, 1 if self.config.lockstep else 0,
+            float(uu[0]), float(uu[1]), float(uu[2]), float(uu[3]), *_ZERO12, mode))
         self.statistics.actuator_out += 1
         # consumed charge over the vehicle time since the last step (A * s -> mAh), whatever the step
         if self._battery_t_us is not None and 0 < t - self._battery_t_us <= 100_000:
@@ -1495,11 +1510,16 @@ class MockAutopilot:
                     if s.next_due_us <= t:
                         s.next_due_us = t + s.interval_us
                 s.once = False
-                msgs = self._build(mid, t)
-                if not msgs:
-                    continue
-                for msg in msgs:
-                    ln.send(msg)
+                fast = _FAST_STREAMS.get(mid)
+                if fast is not None:
+                    if not fast(self, ln, t):
+                        continue
+                else:
+                    msgs = self._build(mid, t)
+                    if not msgs:
+                        continue
+                    for msg in msgs:
+                        ln.send(msg)
                 if mid == _ID_ODOMETRY:
                     ln.recent_odometry.append(t)
                     if ln.lockstep_peer:
@@ -1664,16 +1684,17 @@ class MockAutopilot:
         return m.MAVLink_gps_global_origin_message(units.deg_to_degE7(o.lat_deg), units.deg_to_degE7(o.lon_deg),
                                                    units.m_to_mm(o.alt_m), t)
 
-    def _msg_extended_sys_state(self, t: int = 0) -> Any:
+    def _landed_state_code(self) -> int:
         if self.landed:
-            ls = m.MAV_LANDED_STATE_ON_GROUND
-        elif self.mode == "TAKEOFF":
-            ls = m.MAV_LANDED_STATE_TAKEOFF
-        elif self.mode == "LAND":
-            ls = m.MAV_LANDED_STATE_LANDING
-        else:
-            ls = m.MAV_LANDED_STATE_IN_AIR
-        return m.MAVLink_extended_sys_state_message(m.MAV_VTOL_STATE_UNDEFINED, ls)
+            return m.MAV_LANDED_STATE_ON_GROUND
+        if self.mode == "TAKEOFF":
+            return m.MAV_LANDED_STATE_TAKEOFF
+        if self.mode == "LAND":
+            return m.MAV_LANDED_STATE_LANDING
+        return m.MAV_LANDED_STATE_IN_AIR
+
+    def _msg_extended_sys_state(self, t: int = 0) -> Any:
+        return m.MAVLink_extended_sys_state_message(m.MAV_VTOL_STATE_UNDEFINED, self._landed_state_code())
 
     def _msg_esc_status(self, t: int) -> Any:
         e = self._esc
@@ -1681,8 +1702,9 @@ class MockAutopilot:
             return None
         return MAVLink_esc_status_message(0, t, list(e.rpm), list(e.voltage), list(e.current))
 
-    def _msg_odometry(self, t: int) -> Any:
-        """ODOMETRY as PX4 v1.13 sends it: pose in local NED, twist in body FRD (child frame)."""
+    def _odometry_values(self) -> tuple[float, ...] | None:
+        """ODOMETRY's x, y, z (local NED), q (FRD -> NED), vx, vy, vz (body FRD), rollspeed, pitchspeed,
+        yawspeed from the estimate; None without a valid estimate."""
         est = self.estimate
         if not est.valid:
             return None
@@ -1691,13 +1713,46 @@ class MockAutopilot:
         R = quat_to_rotation(q)  # FRD -> NED
         v_body = R.T @ units.enu_to_ned(est.velocity_m_s)
         w = units.flu_to_frd(est.body_rates_rad_s)
+        return (float(p[0]), float(p[1]), float(p[2]), float(q[0]), float(q[1]), float(q[2]), float(q[3]),
+                float(v_body[0]), float(v_body[1]), float(v_body[2]), float(w[0]), float(w[1]), float(w[2]))
+
+    def _odometry_estimator_type(self) -> int:
+        return m.MAV_ESTIMATOR_TYPE_NAIVE if self.config.estimator.kind == "groundtruth" else m.MAV_ESTIMATOR_TYPE_VIO
+
+    def _msg_odometry(self, t: int) -> Any:
+        """ODOMETRY as PX4 v1.13 sends it: pose in local NED, twist in body FRD (child frame)."""
+        v = self._odometry_values()
+        if v is None:
+            return None
         nan21 = [float("nan")] + [0.0] * 20
         return m.MAVLink_odometry_message(
-            t, m.MAV_FRAME_LOCAL_NED, m.MAV_FRAME_BODY_FRD, float(p[0]), float(p[1]), float(p[2]),
-            [float(q[0]), float(q[1]), float(q[2]), float(q[3])], float(v_body[0]), float(v_body[1]),
-            float(v_body[2]), float(w[0]), float(w[1]), float(w[2]), nan21, nan21, 0,
-            m.MAV_ESTIMATOR_TYPE_NAIVE if self.config.estimator.kind == "groundtruth" else m.MAV_ESTIMATOR_TYPE_VIO,
-            100)
+            t, m.MAV_FRAME_LOCAL_NED, m.MAV_FRAME_BODY_FRD, v[0], v[1], v[2], [v[3], v[4], v[5], v[6]],
+            v[7], v[8], v[9], v[10], v[11], v[12], nan21, nan21, 0, self._odometry_estimator_type(), 100)
+
+    # ---- the streams sent every HIL step, packed straight into their wire layout (core.send_fields; the
+    # bytes of ln.send(self._msg_...(t)), tests/test_lean_endpoints.py): True when sent
+    def _fast_odometry(self, ln: _ApiLink, t: int) -> bool:
+        v = self._odometry_values()
+        if v is None:
+            return False
+        # wire order: time_usec, x, y, z, q[4], vx, vy, vz, rates[3], pose_covariance[21],
+        # velocity_covariance[21], frame_id, child_frame_id, reset_counter, estimator_type, quality
+        ln.send_fields(_ODOMETRY, t, *v, *_NAN21, *_NAN21, _FRAME_LOCAL_NED, _FRAME_BODY_FRD, 0,
+                       self._odometry_estimator_type(), 100)
+        return True
+
+    def _fast_esc_status(self, ln: _ApiLink, t: int) -> bool:
+        e = self._esc
+        if e is None:
+            return False
+        r, v, c = e.rpm, e.voltage, e.current
+        ln.send_fields(MAVLink_esc_status_message, t, r[0], r[1], r[2], r[3], v[0], v[1], v[2], v[3],
+                       c[0], c[1], c[2], c[3], 0)
+        return True
+
+    def _fast_extended_sys_state(self, ln: _ApiLink, t: int) -> bool:
+        ln.send_fields(_EXTENDED_SYS_STATE, m.MAV_VTOL_STATE_UNDEFINED, self._landed_state_code())
+        return True
 
     def _msg_actuator_output_status(self, t: int) -> Any:
         # PX4 reports its outputs as PWM [us]: 900 disarmed (PWM_MAIN_DISARM), 1000 + 1000 u armed
@@ -1723,6 +1778,46 @@ class MockAutopilot:
 
 # The baseline's state vectors (controllers.px4_pid): what a non-finite value would poison for good.
 _PID_STATE = ("_v_prev", "_w_prev", "_vel_dot", "_vel_int", "_rate_int")
+# ... and where the compiled baseline keeps them (controllers.px4_pid_kernel's S layout)
+_K_STARTED, _K_T_PREV = 0, 1
+_K_PID_STATE = (2, 5, 8, 11, 14)
+_K_SAT_POS, _K_SAT_NEG, _K_LP_D1, _K_LP_D2 = 17, 20, 23, 26
+
+# The compiled baseline: controllers.px4_pid_kernel once warm_up_compiled_baseline() has loaded it (the
+# autopilot program does at start-up: loading numba and the kernel takes ~0.4 s, compiling it much longer,
+# which must not stall a lockstep step). None: the class's own step (bit-identical, ~100x slower).
+_KERNEL: Any = None
+from controllers import kernel_layout as _KL  # noqa: E402
+
+
+def warm_up_compiled_baseline() -> bool:
+    """Load (compile if needed) the PX4-style baseline's kernel and fly it from now on; False when the JIT
+    is off or the kernel is not available (the class's step then flies, with the same results)."""
+    global _KERNEL
+    if _KERNEL is not None:
+        return True
+    try:
+        from sim.jit import JIT_ENABLED
+        if not JIT_ENABLED:
+            return False
+        from controllers import px4_pid_kernel as K
+
+        pid = _make_pid(VehicleParams(), ParamStore(), "speed_loop", 1000.0)
+        P, S, cmd_a, tel = K.make_px4_pid_arrays(pid)
+        K.px4_pid_step(P, S, np.zeros(_KL.MEAS_SIZE + pid.n), np.zeros(_KL.REF_SIZE), 0.0, cmd_a, tel)
+    except Exception:  # noqa: BLE001 - no numba, a kernel that does not build: the class flies
+        return False
+    _KERNEL = K
+    return True
+
+
+def _kernel_ok(pid: Any) -> bool:
+    """Does the kernel run this controller's algorithm (pack_px4_pid's conditions)?"""
+    try:
+        _KERNEL.pack_px4_pid(pid)
+    except NotImplementedError:
+        return False
+    return True
 
 
 def _all_finite(values: Any) -> bool:
@@ -1802,6 +1897,14 @@ _BUILDERS = {
 }
 
 
+# The streams a lockstep companion gets every HIL step, packed without message objects (same bytes).
+_FAST_STREAMS = {
+    _ID_ODOMETRY: MockAutopilot._fast_odometry,
+    MAVLINK_MSG_ID_ESC_STATUS: MockAutopilot._fast_esc_status,
+    m.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: MockAutopilot._fast_extended_sys_state,
+}
+
+
 # ----------------------------------------------------------------------------- flight control
 class _FlightControl:
     """What flies the vehicle inside the mock: PX4's mixer for offboard actuator setpoints,
@@ -1814,6 +1917,10 @@ class _FlightControl:
         self.esc_mode, self.rate_hz = esc_mode, rate_hz
         self._mixer: Any = None
         self._pid: Any = None
+        # the compiled baseline (controllers.px4_pid_kernel, bit-identical to the class): (P, S, meas, ref,
+        # cmd, tel) while it owns the baseline's state, else None; the class's object is brought up to date
+        # (_sync_pid) before anything else reads or steps it
+        self._k: tuple[np.ndarray, ...] | None = None
         self._rate_t_prev: float | None = None
         self._meas = FrameMeasurement()
         self._ref = FlatReference()
@@ -1824,16 +1931,19 @@ class _FlightControl:
         if rate_hz != self.rate_hz:
             self.rate_hz = rate_hz
             self._pid = None
+            self._k = None
 
     def _param_changed(self, name: str, value: float) -> None:
         if name.startswith(("MPC_", "MC_")):
             self._pid = None  # rebuilt with the new gains at the next use
+            self._k = None
         elif name == "THR_MDL_FAC":
             self._mixer = None
 
     def reset(self, hard: bool = False) -> None:
         """Integrators and filter memories to zero; ``hard`` also rebuilds the baseline and mixer
         at their next use (after a fault nothing of their state is trusted)."""
+        self._k = None  # repacked from the reset object at its next use
         if self._pid is not None:
             self._pid.reset()
         if hard:
@@ -1851,6 +1961,16 @@ class _FlightControl:
         if pid is None:
             return True
         acc = 0.0
+        k = self._k
+        if k is not None:  # the compiled baseline's state: the same vectors, in the same order
+            S = k[1]
+            for off in _K_PID_STATE:
+                a = S[off:off + 3]
+                acc += float(a @ a)
+            if getattr(pid, "_dgyro", None) is not None:
+                d1, d2 = S[_K_LP_D1:_K_LP_D1 + 3], S[_K_LP_D2:_K_LP_D2 + 3]
+                acc += float(d1 @ d1) + float(d2 @ d2)
+            return math.isfinite(acc)
         for name in _PID_STATE:
             a = getattr(pid, name, None)
             if a is not None:
@@ -1871,9 +1991,55 @@ class _FlightControl:
         return self._mixer
 
     def pid(self) -> Any:
+        """The baseline's object, with the state the compiled baseline has flown it to (if it has)."""
         if self._pid is None:
             self._pid = _make_pid(self.nominal, self.params, self.esc_mode, self.rate_hz)
+        if self._k is not None:
+            self._sync_pid()
         return self._pid
+
+    def _sync_pid(self) -> None:
+        """Write the compiled baseline's state into the object (pack_px4_pid's S layout) and hand the state
+        back to it: its next position step repacks."""
+        k, pid = self._k, self._pid
+        self._k = None
+        if k is None or pid is None:
+            return
+        S = k[1]
+        pid._t_prev = float(S[_K_T_PREV]) if S[_K_STARTED] != 0.0 else None
+        for name, off in zip(_PID_STATE, _K_PID_STATE):
+            setattr(pid, name, S[off:off + 3].copy())
+        pid._sat_pos[:] = S[_K_SAT_POS:_K_SAT_POS + 3] != 0.0
+        pid._sat_neg[:] = S[_K_SAT_NEG:_K_SAT_NEG + 3] != 0.0
+        lp = pid._dgyro
+        lp.d1 = S[_K_LP_D1:_K_LP_D1 + 3].copy()
+        lp.d2 = S[_K_LP_D2:_K_LP_D2 + 3].copy()
+
+    def _position_step(self, ref: FlatReference, t_s: float) -> np.ndarray:
+        """The baseline's step on self._meas and ref: the motor outputs. On the compiled kernel when it is
+        loaded (warm_up_compiled_baseline) and takes this controller, else the class's own step."""
+        if self._k is None:
+            pid = self.pid()
+            if _KERNEL is None or not _kernel_ok(pid):
+                cmd = pid.step(self._meas, ref, t_s)
+                return np.asarray(cmd.u, dtype=float)[:4]
+            P, S, cmd_a, tel = _KERNEL.make_px4_pid_arrays(pid)
+            self._k = (P, S, np.zeros(_KL.MEAS_SIZE + pid.n), np.zeros(_KL.REF_SIZE), cmd_a, tel)
+        P, S, meas, r, cmd_a, tel = self._k
+        mm = self._meas
+        meas[_KL.M_POS:_KL.M_POS + 3] = mm.position_m
+        meas[_KL.M_VEL:_KL.M_VEL + 3] = mm.velocity_m_s
+        meas[_KL.M_EUL:_KL.M_EUL + 3] = mm.euler_rad
+        meas[_KL.M_RATES:_KL.M_RATES + 3] = mm.body_rates_rad_s
+        r[_KL.R_POS:_KL.R_POS + 3] = ref.position_m
+        r[_KL.R_VEL:_KL.R_VEL + 3] = ref.velocity_m_s
+        r[_KL.R_ACC:_KL.R_ACC + 3] = ref.acceleration_m_s2
+        r[_KL.R_JERK:_KL.R_JERK + 3] = ref.jerk_m_s3
+        r[_KL.R_YAW] = ref.yaw_rad
+        r[_KL.R_YAW_RATE] = ref.yaw_rate_rad_s
+        r[_KL.R_YAW_ACC] = ref.yaw_acceleration_rad_s2
+        _KERNEL.px4_pid_step(P, S, meas, r, t_s, cmd_a, tel)
+        return cmd_a[:4].copy()
 
     def outputs(self, ap: MockAutopilot, t: int) -> np.ndarray | None:
         """Motor outputs in [0, 1] for the current mode, or None (zero: landed idle)."""
@@ -1926,8 +2092,7 @@ class _FlightControl:
                 ref.velocity_m_s[2] = v
             else:
                 ref.position_m[2] = ap._takeoff_target_z
-        cmd = self.pid().step(self._meas, ref, t_s)
-        return np.asarray(cmd.u, dtype=float)[:4]
+        return self._position_step(ref, t_s)
 
     def _fill_measurement(self, est: StateEstimate) -> None:
         mm = self._meas

@@ -47,7 +47,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .autopilot import AutopilotConfig, MockAutopilot
+from .autopilot import AutopilotConfig, MockAutopilot, warm_up_compiled_baseline
 from .core import SigningConfig, key_file_exposure, load_signing_key
 from .estimator import EstimatorConfig
 from .transport import Endpoint, exposure_warning, parse_endpoint
@@ -465,6 +465,9 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
             exposed = key_file_exposure(key_file) if key_file else None
             if exposed:
                 say(f"warning: {exposed}")
+        # the PX4-style baseline (HOLD/LAND/TAKEOFF, position setpoints) on its compiled kernel, loaded now:
+        # loading (or compiling) it must not stall a lockstep step later
+        warm_up_compiled_baseline()
         core = MockAutopilot(cfg, nominal, now_us=_now_us(), signing=signing)
     except (ValueError, OSError) as e:  # SigningKeyError is a ValueError
         say(str(e))

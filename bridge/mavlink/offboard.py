@@ -125,6 +125,11 @@ _PX4_MAIN_AUTO = 4
 _PX4_SUB_LOITER = 3  # HOLD
 _PX4_SUB_LAND = 6
 _ATTITUDE_IGNORE = 128
+# the setpoints (one per ODOMETRY), packed straight into their wire layout (core.send_fields: the bytes of
+# send(MAVLink_set_actuator_control_target_message(...)) / send(MAVLink_set_attitude_target_message(...)))
+_SET_ACTUATOR_CONTROL_TARGET = m.MAVLink_set_actuator_control_target_message
+_SET_ATTITUDE_TARGET = m.MAVLink_set_attitude_target_message
+_isfinite = math.isfinite
 
 
 @dataclass(frozen=True)
@@ -773,9 +778,9 @@ class OffboardCompanion:
     # ------------------------------------------------------------------ control
     def _fill_measurement(self, msg: Any) -> bool:
         """ODOMETRY (pose local NED, twist in child frame) -> internal-frame measurement; False if unusable."""
-        vals = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.rollspeed, msg.pitchspeed, msg.yawspeed, *msg.q)
-        if not all(math.isfinite(v) for v in vals):
-            return False
+        for v in (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.rollspeed, msg.pitchspeed, msg.yawspeed, *msg.q):
+            if not _isfinite(v):
+                return False
         q_ned = np.asarray(msg.q, dtype=float)
         n = float(np.linalg.norm(q_ned))
         if not (0.5 < n < 1.5):
@@ -785,12 +790,18 @@ class OffboardCompanion:
         if msg.child_frame_id == m.MAV_FRAME_BODY_FRD:
             v = quat_to_rotation(q_ned) @ v  # twist in body FRD (PX4 v1.13) -> NED
         mm = self._meas
-        mm.position_m[:] = units.ned_to_enu((msg.x, msg.y, msg.z)) + self._origin
-        mm.velocity_m_s[:] = units.ned_to_enu(v)
+        # NED -> ENU and FRD -> FLU are exact permutations and sign changes: done on floats, element by element
+        pos, o = mm.position_m, self._origin
+        pos[0] = msg.y + o[0]
+        pos[1] = msg.x + o[1]
+        pos[2] = -msg.z + o[2]
+        vel = mm.velocity_m_s
+        vel[0], vel[1], vel[2] = v[1], v[0], -v[2]
         q = units.q_enu_flu_from_q_ned_frd(q_ned)
         self._q[:] = q
         mm.euler_rad[:] = quat_to_euler(q)
-        mm.body_rates_rad_s[:] = units.frd_to_flu((msg.rollspeed, msg.pitchspeed, msg.yawspeed))
+        w = mm.body_rates_rad_s
+        w[0], w[1], w[2] = msg.rollspeed, -msg.pitchspeed, -msg.yawspeed
         t = int(msg.time_usec)
         fresh = (self._rotor_t is not None and abs(t - self._rotor_t) <= self.config.rotor_speed_max_age_s * 1e6)
         mm.rotor_speed_rad_s = self._rotor.copy() if (fresh and self.config.use_rotor_speeds) else None
@@ -805,12 +816,16 @@ class OffboardCompanion:
         self._flush_commands()
         ts, tc = self._target if self._target is not None else (1, 1)
         if self.config.interface == "actuators":
-            controls = [float(sp[0]), float(sp[1]), float(sp[2]), float(sp[3]), 0.0, 0.0, 0.0, 0.0]
-            self._send(m.MAVLink_set_actuator_control_target_message(t, 0, ts, tc, controls))
+            # wire order: time_usec, controls[8], group_mlx, target_system, target_component
+            self._out.append(self.conn.send_fields(
+                _SET_ACTUATOR_CONTROL_TARGET, t, float(sp[0]), float(sp[1]), float(sp[2]), float(sp[3]),
+                0.0, 0.0, 0.0, 0.0, 0, ts, tc))
         else:
-            self._send(m.MAVLink_set_attitude_target_message(
-                (t // 1000) & 0xFFFFFFFF, ts, tc, _ATTITUDE_IGNORE, [1.0, 0.0, 0.0, 0.0],
-                float(sp[0]), float(sp[1]), float(sp[2]), float(sp[3])))
+            # wire order: time_boot_ms, q[4], body_roll_rate, body_pitch_rate, body_yaw_rate, thrust,
+            # target_system, target_component, type_mask
+            self._out.append(self.conn.send_fields(
+                _SET_ATTITUDE_TARGET, (t // 1000) & 0xFFFFFFFF, 1.0, 0.0, 0.0, 0.0,
+                float(sp[0]), float(sp[1]), float(sp[2]), float(sp[3]), ts, tc, _ATTITUDE_IGNORE))
         self._last_setpoint = tuple(sp)
         self.statistics.setpoints_sent += 1
 
