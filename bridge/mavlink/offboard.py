@@ -1142,6 +1142,7 @@ def _open_log(path: str, controller: Any = None) -> tuple[Callable[[StepRecord],
 
 def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = None) -> int:
     from bridge.scenario import ScenarioError, load_scenario
+    from controllers.compiled import compiled_or_python
     from controllers.outer_loop import make_outer_loop
     from controllers.reference import make_reference
 
@@ -1174,7 +1175,8 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
             say(f"warning: {exposed}")
     c = scenario.controller
     gains = c.px4 if c.name == "px4_pid" else c.outer
-    controller = make_outer_loop(c.name, scenario.vehicle, gains, args.rate)
+    # On its compiled kernel where there is one (controllers.compiled: the class's results, ~40x cheaper).
+    controller = compiled_or_python(make_outer_loop(c.name, scenario.vehicle, gains, args.rate))
     reference = make_reference(scenario.reference)
     # Vision fused by EKF2 puts PX4's local frame on the vision frame: the simulator's world (its ODOMETRY
     # is about the world origin). PX4 still announces a GPS_GLOBAL_ORIGIN from GPS, which must not move it.
