@@ -113,7 +113,9 @@ def test_mock_and_px4_agree_on_the_rates_path(tmp_path: Path) -> None:
     print(f"\nrates path, paper_px4: RMS error mock {a * 1000:.1f} mm, PX4 v1.13 {b * 1000:.1f} mm "
           f"({100 * (a - b) / b:+.0f} %)")
     assert mock["status"] == "completed", p.stdout + p.stderr
-    assert abs(a - b) <= 0.3 * b, f"mock {a:.4f} m against PX4 {b:.4f} m"
+    # PX4's lockstep run is not repeatable to the mm: the companion answers within the gate's lag, not at
+    # a fixed vehicle time; measured 14.5-18.3 mm RMS over runs (docs/mock-autopilot.md), the mock 12.8 mm.
+    assert abs(a - b) <= 0.4 * b, f"mock {a:.4f} m against PX4 {b:.4f} m"
 
 
 @needs_px4
