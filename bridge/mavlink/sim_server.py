@@ -241,6 +241,7 @@ def serve_hil(
     """
     say = log or (lambda _m: None)
     pacer = Pacer(speed)
+    boot_pacer = Pacer(1.0)  # the boot: real time at most (below)
     sim = core.sim
     t_start = sim.t_us
     wall0 = time.monotonic()
@@ -259,7 +260,11 @@ def serve_hil(
             reason = "duration"
             break
         ready = core.ready_to_step() or core.safing
-        timeout = min(pacer.wait_s(), _IDLE_POLL_S) if ready else _IDLE_POLL_S
+        # Boot steps (before the autopilot's first HIL_ACTUATOR_CONTROLS) at real time at most: the
+        # autopilot's answer then arrives after a few of them whatever the host's speed, so a lockstep
+        # run's first controlled step, and everything after it, is the same on a fast or slow machine.
+        step_pacer = boot_pacer if (core.config.lockstep and not core.actuator_seen) else pacer
+        timeout = min(step_pacer.wait_s(), _IDLE_POLL_S) if ready else _IDLE_POLL_S
         gone = False
         for kind, value in transport.poll(timeout):
             if kind == "data":
@@ -304,7 +309,8 @@ def serve_hil(
         if ready and gate is not None and gate.holding(sim.t_us):
             gate.wait(0.002)
             continue
-        if ready and pacer.wait_s() == 0.0:
+        step_pacer = boot_pacer if (core.config.lockstep and not core.actuator_seen) else pacer
+        if ready and step_pacer.wait_s() == 0.0:
             c0 = time.monotonic()
             core.step()
             transport.send(core.data_to_send())
@@ -315,7 +321,7 @@ def serve_hil(
             if on_step is not None:
                 on_step()
                 overlapped_s += time.monotonic() - t_sent
-            pacer.stepped(step_us)
+            step_pacer.stepped(step_us)
             waiting_said = None
             continue
         else:
