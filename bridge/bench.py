@@ -154,6 +154,18 @@ def _echo_server(kind: str, conn: Any, size: int) -> None:
         srv.close()
 
 
+def _stop_peer(sock: Any, proc: Any, parent: Any, child: Any) -> None:
+    """Close a measurement's socket, then its peer process (joined, terminated if it hangs) and pipe."""
+    if sock is not None:
+        sock.close()
+    proc.join(5.0)
+    if proc.is_alive():
+        proc.terminate()
+        proc.join(2.0)
+    parent.close()
+    child.close()
+
+
 def socket_round_trips(kind: str, n: int, size: int = SMALL_MESSAGE_BYTES, warmup: int = 200) -> list[float]:
     """Round-trip times [us] of ``n`` ``size``-byte messages to an echo process on 127.0.0.1 (``udp``/``tcp``)."""
     ctx = mp.get_context("spawn")  # no fork of a process that may hold numba's or dask's threads
@@ -197,14 +209,7 @@ def socket_round_trips(kind: str, n: int, size: int = SMALL_MESSAGE_BYTES, warmu
                 if k >= warmup:
                     out.append((perf() - t0) * 1e-3)
     finally:
-        if s is not None:
-            s.close()
-        proc.join(5.0)
-        if proc.is_alive():
-            proc.terminate()
-            proc.join(2.0)
-        parent.close()
-        child.close()
+        _stop_peer(s, proc, parent, child)
     return out
 
 
@@ -446,14 +451,7 @@ def offboard_latency(scenario_path: str, n: int, rate_hz: float = 1000.0,
         s.send(b"q")
         busy = parent.recv() if parent.poll(10.0) else []
     finally:
-        if s is not None:
-            s.close()
-        proc.join(5.0)
-        if proc.is_alive():
-            proc.terminate()
-            proc.join(2.0)
-        parent.close()
-        child.close()
+        _stop_peer(s, proc, parent, child)
     return out, busy[1 + warmup:]
 
 

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from .kernel_layout import cmd_omega_ref, cmd_saturated, cmd_U, cmd_u
+from .kernel_layout import MEAS_SIZE, REF_SIZE, cmd_omega_ref, cmd_saturated, cmd_size, cmd_U, cmd_u
 from .types import ActuatorCommand, FlatReference, FrameMeasurement
 
 
@@ -47,8 +47,6 @@ class Compiled:
         self.n = n
         self.cmd = ActuatorCommand.zeros(n, cmd.esc_mode if cmd is not None else getattr(controller, "esc_mode",
                                                                                          "speed_loop"))
-        from .kernel_layout import MEAS_SIZE, REF_SIZE, cmd_size
-
         self._m = np.zeros(MEAS_SIZE + n)
         self._r = np.zeros(REF_SIZE)
         self._c = np.zeros(cmd_size(n))
