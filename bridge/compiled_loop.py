@@ -32,14 +32,14 @@ import numpy as np
 from sim.jit import JIT_ENABLED, kernel, refresh_cache_on_change
 
 from controllers import kernel_layout as KL
-from controllers.motor_loop import _S_XI1, _S_XI2, _S_XW1, _S_XW2
 from controllers.outer_loop_kernel import outer_loop_step, pack_outer_loop
 from controllers.px4_pid_kernel import pack_px4_pid, px4_pid_step
 from controllers.reference_kernel import pack_reference, reference_sample
 from sim import plant_kernel as PK
 from sim.motor import F_VOLTAGE_CLIPPED, M_CURRENT, M_SPEED, M_VOLTAGE
 
-from .compiled_plant import MOT_CURRENT_REF, MOT_OMEGA_REF, MOT_U, PackedPlant, plant_advance
+from .compiled_plant import (DELTA_SIZE, MOT_CURRENT_REF, MOT_OMEGA_REF, MOT_U, PackedPlant, esc_estimator_columns,
+                             motor_delta_params, plant_advance)
 
 # numba caches a kernel by its own file's stamp only, and _run_steps carries the code of every kernel it
 # calls, with the constants those took from their own sources: all of them (transitively) are listed here.
@@ -57,7 +57,7 @@ CTRL_OUTER, CTRL_PX4 = 0, 1
 (C_N, C_N_STD, C_N_TEL, C_HAS_DELTA, C_HAS_ESC_COLS, C_PERIOD_US, C_PHYS_US, C_N_STEPS, C_SPEED_LOOP, C_IDLE,
  C_WIND_MEASURED, C_PERIOD_S, C_WIND_COL, C_CTRL, C_W_DRAWS, C_S_DRAWS) = range(16)
 C_MODEL_IDX = 16  # (6) telemetry index of model_acc_c
-C_DELTA = 22  # (14) plant then nominal K_m, B_m, J_m, kappa_tau, R, K_b, L
+C_DELTA = 22  # (DELTA_SIZE) compiled_plant.motor_delta_params
 C_SIZE = 36
 # LS: the loop's own state between calls.
 L_K, L_HAVE_PENDING, L_STATUS = 0, 1, 2
@@ -126,22 +126,7 @@ def _fill_row(row, CFG, X, MOT, M, F, bat, ref, cmd, tel, lawS, eul):
             row[i + j] = nan
         i += 6
     if CFG[C_HAS_ESC_COLS] != 0.0:
-        c = C_DELTA
-        for k in range(n):
-            w, cur, v = M[M_SPEED, k], M[M_CURRENT, k], M[M_VOLTAGE, k]
-            row[i + k] = lawS[_S_XW1, k]
-            row[i + n + k] = lawS[_S_XW2, k]
-            row[i + 2 * n + k] = lawS[_S_XI1, k]
-            row[i + 3 * n + k] = lawS[_S_XI2, k]
-            row[i + 4 * n + k] = w - (MOT[MOT_OMEGA_REF, k] if speed_loop else nan)
-            row[i + 5 * n + k] = cur - (MOT[MOT_CURRENT_REF, k] if speed_loop else nan)
-            # _DeltaModel.motor: (plant - nominal) of eq. 4's right-hand sides.
-            wd_pl = (CFG[c] * cur - CFG[c + 1] * w - CFG[c + 3] * w * abs(w)) / CFG[c + 2]
-            wd_nom = (CFG[c + 7] * cur - CFG[c + 8] * w - CFG[c + 10] * w * abs(w)) / CFG[c + 9]
-            id_pl = (v - CFG[c + 4] * cur - CFG[c + 5] * w) / CFG[c + 6]
-            id_nom = (v - CFG[c + 11] * cur - CFG[c + 12] * w) / CFG[c + 13]
-            row[i + 6 * n + k] = wd_pl - wd_nom
-            row[i + 7 * n + k] = id_pl - id_nom
+        esc_estimator_columns(row, i, n, lawS, M, MOT, speed_loop, CFG[C_DELTA:C_DELTA + DELTA_SIZE])
 
 
 @kernel
@@ -280,9 +265,7 @@ class CompiledLoop:
         cfg[C_W_DRAWS], cfg[C_S_DRAWS] = P.w_draws, P.s_draws
         if model_idx:
             cfg[C_MODEL_IDX:C_MODEL_IDX + 6] = model_idx
-        for off, m, kt in ((0, deltas.pl_m, deltas.pl_kt), (7, deltas.nom_m, deltas.nom_kt)):  # runner._DeltaModel's
-            cfg[C_DELTA + off:C_DELTA + off + 7] = (m.K_m_N_m_A, m.B_m_N_m_s_rad, m.J_m_kg_m2, kt, m.R_ohm,
-                                                    m.K_b_V_s_rad, m.L_H)
+        cfg[C_DELTA:C_DELTA + DELTA_SIZE] = motor_delta_params(deltas)
         self.CFG = cfg
         n_cols = len(columns)
         self.n_cols = n_cols

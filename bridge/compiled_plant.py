@@ -20,6 +20,7 @@ without a kernel, numba off) raises NotImplementedError from PackedPlant.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -27,7 +28,7 @@ import numpy as np
 from sim.jit import JIT_ENABLED, kernel, refresh_cache_on_change
 
 if JIT_ENABLED:
-    from controllers.motor_loop import _P_SIZE, _S_CREF, _S_SIZE, _compiled_law_kernel
+    from controllers.motor_loop import _P_SIZE, _S_CREF, _S_SIZE, _S_XI1, _S_XI2, _S_XW1, _S_XW2, _compiled_law_kernel
     from sim import plant_kernel as PK
     from sim.motor import (DISARMED_OUTPUT, ESC_DRIVE, M_CURRENT, M_SPEED, M_SUM_W, M_SUM_W2, M_VOLTAGE,
                            compiled_esc_tick, esc_tick_params)
@@ -47,7 +48,8 @@ if JIT_ENABLED:
     _X_VBAT, _X_IBAT = PK.X_VBAT, PK.X_IBAT
     _quat_to_rotation, _quat_to_euler, _rigid_body_step = PK.quat_to_rotation, PK.quat_to_euler, PK.rigid_body_step
 else:  # the Python Simulator is used instead
-    _S_CREF = 0
+    from controllers.motor_loop import _S_CREF, _S_XI1, _S_XI2, _S_XW1, _S_XW2
+    from sim.motor import M_CURRENT, M_SPEED, M_VOLTAGE
 
 # G: the plant's constants for plant_advance.
 G_N, G_PHYS_US, G_N_SUB, G_DT_ESC, G_SPEED_LOOP, G_OMEGA_MAX, G_SENSORS = range(7)
@@ -133,6 +135,41 @@ def plant_advance(duration_us, t0_us, armed, G, PL, X, MOT, M, F, bat, prm, prm_
 
 if JIT_ENABLED:
     plant_advance = kernel(plant_advance)
+
+# The true motor variations of runner._DeltaModel as numbers: plant then nominal K_m, B_m, J_m, kappa_tau,
+# R, K_b, L (eq. 4's right-hand sides, equations.md section 7).
+DELTA_SIZE = 14
+
+
+def motor_delta_params(deltas: Any) -> np.ndarray:
+    """``esc_estimator_columns``'s ``D`` from a runner._DeltaModel."""
+    D = np.zeros(DELTA_SIZE)
+    for off, m, kt in ((0, deltas.pl_m, deltas.pl_kt), (7, deltas.nom_m, deltas.nom_kt)):
+        D[off:off + 7] = (m.K_m_N_m_A, m.B_m_N_m_s_rad, m.J_m_kg_m2, kt, m.R_ohm, m.K_b_V_s_rad, m.L_H)
+    return D
+
+
+@kernel
+def esc_estimator_columns(row, i, n, lawS, M, MOT, speed_loop, D):
+    """The ESC law's estimator columns from ``row[i]`` (truthlog.MOTOR_ESTIMATOR_NAMES, 8 n values): its
+    states, the speed and current errors, and the true variations of runner._DeltaModel.motor."""
+    nan = math.nan
+    for k in range(n):
+        w, cur, v = M[M_SPEED, k], M[M_CURRENT, k], M[M_VOLTAGE, k]
+        row[i + k] = lawS[_S_XW1, k]
+        row[i + n + k] = lawS[_S_XW2, k]
+        row[i + 2 * n + k] = lawS[_S_XI1, k]
+        row[i + 3 * n + k] = lawS[_S_XI2, k]
+        row[i + 4 * n + k] = w - (MOT[MOT_OMEGA_REF, k] if speed_loop else nan)
+        row[i + 5 * n + k] = cur - (MOT[MOT_CURRENT_REF, k] if speed_loop else nan)
+        # _DeltaModel.motor: (plant - nominal) of eq. 4's right-hand sides, in its operation order.
+        wd_pl = (D[0] * cur - D[1] * w - D[3] * w * abs(w)) / D[2]
+        wd_nom = (D[7] * cur - D[8] * w - D[10] * w * abs(w)) / D[9]
+        id_pl = (v - D[4] * cur - D[5] * w) / D[6]
+        id_nom = (v - D[11] * cur - D[12] * w) / D[13]
+        row[i + 6 * n + k] = wd_pl - wd_nom
+        row[i + 7 * n + k] = id_pl - id_nom
+
 
 
 class PackedPlant:

@@ -567,6 +567,10 @@ def _link_stats(out: Path, step_us: int) -> dict[str, Any]:
             wall = float(sim["wall_time_s"])
             hil["autopilot_share_of_wall"] = tm.get("autopilot_answer_wait_s", 0.0) / wall
             hil["simulator_share_of_wall"] = tm.get("simulator_compute_s", 0.0) / wall
+            if tm.get("simulator_cpu_s") is not None:
+                # the simulator process's CPU time (physics, MAVLink, sockets, truth log) per wall second
+                hil["simulator_cpu_share_of_wall"] = tm["simulator_cpu_s"] / wall
+                hil["simulator_cpu_per_step_ms"] = 1e3 * tm["simulator_cpu_s"] / steps if steps else None
             hil["autopilot_answer_mean_ms"] = tm.get("autopilot_answer_mean_ms")
             hil["simulator_step_mean_ms"] = tm.get("simulator_step_mean_ms")
     api_ends = {"autopilot": end(ap_links.get("mavlink0")), "companion": end((off or {}).get("link"))}

@@ -14,7 +14,18 @@ from typing import Any
 
 import numpy as np
 
+from sim.jit import JIT_ENABLED, kernel, refresh_cache_on_change
+
 from .logging import LogWriter
+
+if JIT_ENABLED:
+    from sim import plant_kernel as PK
+    from sim.motor import F_VOLTAGE_CLIPPED, M_CURRENT, M_SPEED, M_VOLTAGE
+
+    from .compiled_plant import G_SPEED_LOOP, MOT_CURRENT_REF, MOT_OMEGA_REF, esc_estimator_columns, motor_delta_params
+
+    refresh_cache_on_change(__file__, ("bridge/compiled_plant.py", "sim/plant_kernel.py", "sim/motor.py",
+                                       "controllers/motor_loop.py"))
 
 
 MOTOR_ESTIMATOR_NAMES = ("xi_omega1", "xi_omega2", "xi_i1", "xi_i2", "e_omega", "e_i", "delta_omega", "delta_i")
@@ -62,6 +73,20 @@ class TruthLog:
             self._deltas = _DeltaModel(scenario)
         self.writer = LogWriter(path, truth_columns(self.n, self._deltas is not None))
         self._row = np.zeros(len(self.writer.columns))
+        packed = getattr(sim, "packed", None)  # a bridge.mavlink.plant.CompiledPlant: its arrays are the truth
+        if JIT_ENABLED and packed is not None:
+            self._packed = packed
+            self._D = motor_delta_params(self._deltas) if self._deltas is not None else np.zeros(0)
+            self._speed_loop = bool(packed.G[G_SPEED_LOOP])
+            self.write = self._write_compiled  # type: ignore[method-assign]
+
+    def _write_compiled(self) -> None:
+        """``write`` from the compiled plant's arrays in one kernel call (the same row, bit for bit)."""
+        P, tr = self._packed, self.sim.truth
+        off = self.clock_offset()
+        _truth_row(self._row, self.n, P.X, P.M, P.F, P.MOT, P.bat, P.eul, P.lawS, self._D, self._speed_loop,
+                   tr.crashed, float("nan") if off is None else float(off), tr.t_us)
+        self.writer.write_row(self._row)
 
     def write(self) -> None:
         tr, row, n = self.sim.truth, self._row, self.n
@@ -96,3 +121,37 @@ class TruthLog:
 
     def close(self) -> None:
         self.writer.close()
+
+
+@kernel
+def _truth_row(row, n, X, M, F, MOT, bat, eul, lawS, D, speed_loop, crashed, clock_offset, t_us):
+    """TruthLog.write's row from a compiled plant's arrays (bridge.compiled_plant.PackedPlant)."""
+    nan = np.nan
+    row[0] = t_us
+    for j in range(3):
+        row[1 + j] = X[PK.X_STATE + j]
+        row[4 + j] = X[PK.X_STATE + 3 + j]
+        row[7 + j] = eul[j]
+        row[10 + j] = X[PK.X_STATE + 10 + j]
+    k = 13
+    for m in range(n):
+        row[k + m] = M[M_SPEED, m]
+        row[k + n + m] = M[M_CURRENT, m]
+        row[k + 2 * n + m] = MOT[MOT_CURRENT_REF, m] if speed_loop else nan
+        row[k + 3 * n + m] = MOT[MOT_OMEGA_REF, m] if speed_loop else nan
+        row[k + 4 * n + m] = M[M_VOLTAGE, m]
+    k += 5 * n
+    row[k] = bat[0]
+    row[k + 1] = bat[1]
+    for j in range(3):
+        row[k + 2 + j] = X[PK.X_WIND + j]
+        row[k + 5 + j] = X[PK.X_FAERO + j]
+        row[k + 8 + j] = X[PK.X_TAERO + j]
+    k += 11
+    for m in range(n):
+        row[k + m] = 1.0 if F[F_VOLTAGE_CLIPPED, m] else 0.0
+    row[k + n] = 1.0 if X[PK.X_LANDED] != 0.0 else 0.0
+    row[k + n + 1] = 1.0 if crashed else 0.0
+    row[k + n + 2] = clock_offset
+    if D.size:
+        esc_estimator_columns(row, k + n + 3, n, lawS, M, MOT, speed_loop, D)

@@ -45,7 +45,11 @@ def refresh_cache_on_change(kernel_file: str, dependencies: tuple[str, ...]) -> 
     from pathlib import Path
 
     src = Path(kernel_file).resolve()
-    root = src.parent.parent
+    root = src.parent.parent  # the repository root: the first folder above the kernel holding the dependencies
+    for up in src.parents:
+        if dependencies and (up / dependencies[0]).is_file():
+            root = up
+            break
     h = hashlib.sha256()
     for rel in dependencies:
         h.update(rel.encode())

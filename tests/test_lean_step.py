@@ -139,6 +139,12 @@ def test_compiled_plant_sends_the_python_simulators_bytes(scenario, step_us, ste
                 plant.t_us, u, 129 if armed else 1, 1)))
     assert chains[1][1].statistics.first_thrust_us is not None
     assert not chains[1][0].truth.landed  # it flew: the armed physics and the wind were compared
+    # the compiled chain framed its steps and decoded its actuators in the kernels (hil_kernel), and
+    # counted what the Python chain counted
+    (_, ca, _), (_, cb, _) = chains
+    assert cb._lean is not None and ca._lean is None
+    assert ca.statistics.as_dict() == cb.statistics.as_dict()
+    assert ca.conn.statistics.as_dict() == cb.conn.statistics.as_dict()
 
 
 def test_per_step_messages_follow_the_autopilots_requests():
@@ -170,3 +176,54 @@ def test_per_step_messages_follow_the_autopilots_requests():
     assert 0 < got["HIL_GPS"] <= 20 * t_end / 1e6  # the GPS model's rate (<= 20 Hz), none in between
     assert set(got) == {"COMMAND_ACK", "HIL_SENSOR", "ODOMETRY", "HIL_STATE_QUATERNION", "HEARTBEAT", "ESC_INFO", "ESC_STATUS",
                         "RAW_RPM", "HIL_GPS"}
+
+
+@pytest.mark.skipif(not JIT_ENABLED, reason="the compiled plant needs numba")
+def test_the_compiled_truth_row_is_the_python_row(tmp_path):
+    """bridge.truthlog on a compiled plant writes, row for row, what it writes on the Python simulator."""
+    from bridge.truthlog import TruthLog
+
+    sc = load_scenario("scenarios/paper_px4.yaml")
+    chains = [_chain("scenarios/paper_px4.yaml", 4000, False), _chain("scenarios/paper_px4.yaml", 4000, True)]
+    logs = [TruthLog(str(tmp_path / f"truth{i}.f64"), plant, lambda: 7, sc) for i, (plant, _, _) in enumerate(chains)]
+    assert logs[1].write.__name__ == "_write_compiled" and logs[0].write.__name__ == "write"
+    rng = np.random.default_rng(2)
+    for k in range(300):
+        armed = k >= 60
+        u = [0.0] * 16
+        if armed:
+            u[:4] = [float(v) for v in 0.5 + 0.02 * rng.standard_normal(4)]
+        for (plant, core, ap), log in zip(chains, logs):
+            core.step()
+            core.data_to_send()
+            log.write()
+            core.receive_data(ap.send(mavlink2.MAVLink_hil_actuator_controls_message(
+                plant.t_us, u, 129 if armed else 1, 1)))
+        assert np.array_equal(logs[0]._row, logs[1]._row, equal_nan=True), k
+    assert np.isfinite(logs[1]._row[-8:]).all()  # the ESC law's true variations were compared, not NaNs
+    for log in logs:
+        log.close()
+    assert (tmp_path / "truth0.f64").read_bytes() == (tmp_path / "truth1.f64").read_bytes()
+
+
+@pytest.mark.skipif(not JIT_ENABLED, reason="the compiled plant needs numba")
+def test_a_bad_actuator_frame_on_the_compiled_path_is_dropped_and_counted():
+    """The kernel decodes only a whole, unsigned HIL_ACTUATOR_CONTROLS with a good CRC; anything else goes
+    to the parser, which drops it and counts it; a frame split over two reads still arrives."""
+    _, core, ap = _chain("scenarios/paper_px4.yaml", 4000, True)
+    assert core._lean is not None
+    core.step()
+    core.data_to_send()
+    good = ap.send(mavlink2.MAVLink_hil_actuator_controls_message(4000, [0.25] * 4 + [0.0] * 12, 129, 1))
+    bad = bytearray(good)
+    bad[20] ^= 0x40  # a flipped bit in the payload
+    st = core.conn.statistics
+    core.receive_data(bytes(bad))
+    assert st.bad_crc == 1 and core.statistics.actuator_messages == 0 and not core.actuator_seen
+    core.receive_data(good[:7])
+    core.receive_data(good[7:])
+    assert core.statistics.actuator_messages == 1 and core.actuator_seen and core.ready_to_step()
+    assert core.sim.MOT[0].tolist() == pytest.approx([core.sim.sim._idle + (1 - core.sim.sim._idle) * 0.25] * 4)
+    frames = st.frames_in
+    core.receive_data(good[:-3])  # a truncated frame: waits for its end, decodes nothing
+    assert st.frames_in == frames and core.statistics.actuator_messages == 1

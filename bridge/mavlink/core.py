@@ -746,12 +746,14 @@ class MavlinkConnection:
         return True
 
     def _account_in(self, msg: Any) -> None:
+        self.count_frame_in(msg.get_seq(), msg.get_srcSystem(), msg.get_srcComponent(), msg.get_type())
+
+    def count_frame_in(self, seq: int, sysid: int, compid: int, name: str) -> None:
+        """Count a decoded frame: its type, and the frames lost before it in the sender's sequence."""
         st = self.statistics
-        seq = msg.get_seq()
         st.frames_in += 1
-        name = msg.get_type()
         st.messages_in[name] = st.messages_in.get(name, 0) + 1
-        key = (msg.get_srcSystem(), msg.get_srcComponent())
+        key = (sysid, compid)
         last = self._last_seq.get(key)
         if last is not None:
             gap = (seq - last - 1) & 0xFF
@@ -759,6 +761,15 @@ class MavlinkConnection:
             if gap and gap != 255:
                 st.drops += gap
         self._last_seq[key] = seq
+
+    def account_frame(self, size: int, seq: int, sysid: int, compid: int, name: str) -> None:
+        """Count a whole frame of ``size`` bytes that the caller framed, checked and decoded itself (an
+        endpoint's compiled fast path, bridge.mavlink.hil_kernel) as ``receive_data`` counts it."""
+        st = self.statistics
+        st.bytes_in += size
+        st.candidates += 1
+        st.crc_bytes += size - 2
+        self.count_frame_in(seq, sysid, compid, name)
 
     # ------------------------------------------------------------------ sending
     def send_fields(self, cls: Any, *fields: Any) -> bytes:

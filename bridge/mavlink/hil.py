@@ -295,6 +295,15 @@ class HilSimulatorCore:
         self._sensor_block = getattr(sim, "sensor_block", None)
         self._streams = [_Stream(mid, cfg.default_interval_us(mid)) for mid in STREAM_IDS]
         self._stream_by_id = {s.msg_id: s for s in self._streams}
+        # on a compiled plant, a step's frames are packed by one kernel (bridge.mavlink.hil_kernel)
+        self._lean = None
+        if getattr(sim, "packed", None) is not None and self._sensor_block is not None:
+            from .hil_kernel import LeanHilStep
+
+            try:
+                self._lean = LeanHilStep(sim, self.conn, cfg, home, self.n_motors)
+            except NotImplementedError:
+                self._lean = None
         self.safing = False  # between peers: the vehicle is being made safe (no peer may connect yet)
         self._safe_deadline_us = 0
         self._reset_link_state()
@@ -361,13 +370,23 @@ class HilSimulatorCore:
         self.sim.set_actuators(self._zeros, armed=False)
         self.sim.advance(self.config.step_us)
         self.statistics.safing_steps += 1
-        self._absorb()  # keep the sensor state current, send nothing
+        if self._lean is not None:  # keep the sensor state current, send nothing
+            self._lean.absorb_only()
+        else:
+            self._absorb()
         self._sensors.gps = None
         self._check_safe()
 
     # ------------------------------------------------------------------ input
     def receive_data(self, data: bytes) -> None:
         """Bytes from the autopilot. Never raises on bad input (counted in ``conn.statistics``)."""
+        lean = self._lean
+        if lean is not None and not self.conn.pending_bytes:
+            # the step's answer alone (PX4 sends it in a segment of its own): decoded by the kernel
+            act = lean.actuators(data)
+            if act is not None:
+                self._actuators(*act)
+                return
         self.conn.receive_data(data)
         for msg in self.conn.events():
             self.on_message(msg)
@@ -387,14 +406,18 @@ class HilSimulatorCore:
             self._on_command(msg)
 
     def _on_actuators(self, msg: Any) -> None:
+        self._actuators(msg.time_usec, msg.flags, msg.mode, msg.controls)
+
+    def _actuators(self, time_usec: int, flags: int, mode: int, controls: Any) -> None:
+        """HIL_ACTUATOR_CONTROLS' fields (module docstring, "Actuators")."""
         st = self.statistics
         st.actuator_messages += 1
         self.autopilot_seen = True
-        st.autopilot_lockstep_flag = bool(msg.flags & 1)
-        if msg.time_usec:
-            st.autopilot_clock_offset_us = int(msg.time_usec) - int(self.sim.t_us)
-        armed = bool(msg.mode & _MODE_FLAG_ARMED)
-        controls, u = msg.controls, self._u
+        st.autopilot_lockstep_flag = bool(flags & 1)
+        if time_usec:
+            st.autopilot_clock_offset_us = int(time_usec) - int(self.sim.t_us)
+        armed = bool(mode & _MODE_FLAG_ARMED)
+        u = self._u
         nan = clamped = 0
         for k in range(self.n_motors):
             v = controls[k] if k < len(controls) else 0.0
@@ -418,7 +441,7 @@ class HilSimulatorCore:
         if not self.actuator_seen:
             self.actuator_seen = True
         if self.config.lockstep:
-            t = msg.time_usec
+            t = time_usec
             if (not self.config.match_time_usec or t == 0 or self._last_sensor_time_us == 0
                     or t >= self._last_sensor_time_us):
                 self._credit = True
@@ -504,22 +527,45 @@ class HilSimulatorCore:
         sim.advance(self.config.step_us)
         st.steps += 1
         t = sim.t_us
-        self._absorb()
-        self._emit_sensor(t)
-        gps = self._sensors.gps
-        if gps is not None:
-            self._emit_gps(t, gps)
-            self._sensors.gps = None
+        due = self._due_streams(t)
+        lean = self._lean
+        if lean is not None:
+            # HIL_SENSOR, HIL_GPS and the due streams up to the first it does not pack, in one kernel call
+            kinds, k = lean.kinds, 0
+            for mid in due:
+                if mid not in kinds:
+                    break
+                k += 1
+            data, gps = lean.encode(t, [kinds[mid] for mid in due[:k]])
+            self._out.append(data)
+            st.hil_sensor_sent += 1
+            if gps:
+                st.hil_gps_sent += 1
+            due = due[k:]
+        else:
+            self._absorb()
+            self._emit_sensor(t)
+            gps = self._sensors.gps
+            if gps is not None:
+                self._emit_gps(t, gps)
+                self._sensors.gps = None
+        for mid in due:
+            self._emit_stream(mid, t)
+        self._last_sensor_time_us = t
+
+    def _due_streams(self, t: int) -> list[int]:
+        """The interval streams due at simulator time ``t``, in STREAM_IDS order; their schedules move on."""
+        due = []
         for s in self._streams:
             if s.once or (s.interval_us and t >= s.next_due_us):
-                self._emit_stream(s.msg_id, t)
+                due.append(s.msg_id)
                 if s.interval_us and t >= s.next_due_us:
                     # Drift-free schedule; after a long gap restart from now instead of bursting.
                     s.next_due_us += s.interval_us
                     if s.next_due_us <= t:
                         s.next_due_us = t + s.interval_us
                 s.once = False
-        self._last_sensor_time_us = t
+        return due
 
     def data_to_send(self) -> bytes:
         """Everything queued for the autopilot since the last call."""

@@ -245,6 +245,7 @@ def serve_hil(
     sim = core.sim
     t_start = sim.t_us
     wall0 = time.monotonic()
+    cpu0 = time.process_time()
     reason = "stopped"
     waiting_said: str | None = None
     flag_warned = False
@@ -343,6 +344,9 @@ def serve_hil(
                 # the simulator's work after a step's sensors went out, done while the autopilot works
                 # (the truth log): not on the lockstep's critical path, so not in simulator_compute_s
                 "simulator_overlapped_s": overlapped_s,
+                # all of this process's CPU time (user + system, every thread) while it served: what the
+                # simulator costs the machine per step, whatever ran in between (PX4 woken by our send)
+                "simulator_cpu_s": time.process_time() - cpu0,
                 **({"companion_gate": gate.statistics()} if gate is not None else {})},
     )
 
