@@ -643,6 +643,36 @@ def mock_run(scenario_path: str, seconds: float | None) -> dict[str, Any]:
     return out
 
 
+def px4_run(launcher: str, seconds: float, version: str = "v1.15") -> dict[str, Any]:
+    """A short lockstep flight through real PX4 SITL (paper_px4, rates interface, gated companion): the
+    run's real-time factor and quadlink's share of a lockstep step.
+
+    Two shares, both of the simulator loop's wall time: ``simulator_share`` is the critical path (from
+    the autopilot's answer to the next step's sensors sent, our send included, in which PX4 itself may
+    already run); ``simulator_cpu_share`` is the simulator process's CPU time (everything it does,
+    truth log included). PX4's answer time is the wait from our send to its answer.
+    """
+    from .mock_run import run_px4
+    from .scenario import load_scenario
+
+    sc = load_scenario("scenarios/paper_px4.yaml", [f"duration_s={seconds:g}"])
+    with tempfile.TemporaryDirectory() as d:
+        r = run_px4(sc, d, progress=False, write_report=False, launcher=launcher, version=version)
+    s = r.summary
+    hil = (s.get("mavlink") or {}).get("hil") or {}
+    sim = ((s.get("mavlink") or {}).get("programs") or {}).get("sim") or {}
+    loop_wall = float(sim.get("wall_time_s") or 0.0)
+    return {"status": s["status"], "version": version, "flight_s": s["duration_s"],
+            "real_time_factor": float(sim.get("sim_time_s") or 0.0) / loop_wall if loop_wall > 0 else None,
+            "step_wall_us": 1e3 * hil["step_round_trip_ms_mean"] if hil.get("step_round_trip_ms_mean") else None,
+            "px4_answer_us": 1e3 * hil["autopilot_answer_mean_ms"] if hil.get("autopilot_answer_mean_ms") else None,
+            "simulator_step_us": 1e3 * hil["simulator_step_mean_ms"] if hil.get("simulator_step_mean_ms") else None,
+            "simulator_cpu_per_step_us": (1e3 * hil["simulator_cpu_per_step_ms"]
+                                          if hil.get("simulator_cpu_per_step_ms") else None),
+            "simulator_share": hil.get("simulator_share_of_wall"),
+            "simulator_cpu_share": hil.get("simulator_cpu_share_of_wall")}
+
+
 # ----------------------------------------------------------------------------- report
 def machine() -> dict[str, Any]:
     model = platform.processor() or platform.machine()
@@ -736,6 +766,15 @@ def run_bench(*, quick: bool = False, scenario: str = "scenarios/paper_simulink.
             + res["socket_limit"]["udp_round_trip_us"]
         res["floor"] = {"step_us": floor_us, "real_time_factor": mock["hil_step_us"] / floor_us,
                         "mock_fraction_of_floor": (mock["real_time_factor"] or 0.0) / (mock["hil_step_us"] / floor_us)}
+    from .px4_sitl import default_launcher
+
+    launcher = default_launcher()
+    if launcher is not None and not quick:
+        log("PX4 SITL lockstep run ...")
+        try:
+            res["px4"] = px4_run(str(launcher), 10.0)
+        except Exception as exc:  # PX4 is a fixture outside quadlink: a failed start is reported, not fatal
+            res["px4"] = {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
     rss = peak_rss()
     res["peak_rss_mib"] = rss["self"]
     res["peak_rss_children_mib"] = rss["children"]
@@ -788,6 +827,14 @@ def table_rows(r: dict[str, Any]) -> list[tuple[str, str, str]]:
         fl = r["floor"]
         rows.append(("codec + socket floor of the chain", _fmt(fl["real_time_factor"], "x RT", 1),
                      f"{mk['messages_per_step']:.1f} messages a step; mock at {100 * fl['mock_fraction_of_floor']:.0f} % of it"))
+    px = r.get("px4")
+    if px and px.get("status") != "failed":
+        rows.append((f"PX4 {px['version']} lockstep chain (paper_px4)", _fmt(px["real_time_factor"], "x RT", 2),
+                     f"{_fmt(px['step_wall_us'], ' us', 0)} a 4 ms step, PX4 answers in {_fmt(px['px4_answer_us'], ' us', 0)}"))
+        rows.append(("quadlink's share of a PX4 lockstep step", _fmt(100 * (px["simulator_share"] or math.nan), " %", 0),
+                     f"critical path {_fmt(px['simulator_step_us'], ' us', 0)}; simulator CPU "
+                     f"{_fmt(px['simulator_cpu_per_step_us'], ' us', 0)} a step = "
+                     f"{_fmt(100 * (px['simulator_cpu_share'] or math.nan), ' %', 0)} of the wall time"))
     rows += [
         ("physics step, compiled ESC", _fmt(st["physics_step"], " us"),
          f"{st['physics_step_python_esc'] / st['physics_step']:.1f}x faster than Python ESC ({st['physics_step_python_esc']:.0f} us), "

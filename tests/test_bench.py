@@ -65,3 +65,19 @@ def test_percentiles_are_ordered_and_the_mock_run_completed(bench: dict) -> None
     assert set(bench["codec"]["messages"]) == {"HIL_SENSOR", "HIL_ACTUATOR_CONTROLS", "ODOMETRY",
                                                "SET_ACTUATOR_CONTROL_TARGET"}
     assert bench["machine"]["cpus"] >= 1 and bench["quick"] is True
+
+
+def test_the_table_reports_a_px4_run_and_a_failed_one(bench: dict) -> None:
+    """A full bench with QUADLINK_PX4_SITL set flies PX4 (bench.px4_run); its rows say the run's speed and
+    quadlink's share of the lockstep step, and a PX4 that failed to start is left out of the table."""
+    from bridge.bench import table_rows
+
+    px4 = {"status": "completed", "version": "v1.15", "flight_s": 10.0, "real_time_factor": 5.0,
+           "step_wall_us": 800.0, "px4_answer_us": 600.0, "simulator_step_us": 150.0,
+           "simulator_cpu_per_step_us": 120.0, "simulator_share": 0.19, "simulator_cpu_share": 0.15}
+    rows = {a: (b, c) for a, b, c in table_rows({**bench, "px4": px4})}
+    assert rows["quadlink's share of a PX4 lockstep step"][0] == "19 %"
+    assert "120 us a step = 15 %" in rows["quadlink's share of a PX4 lockstep step"][1]
+    assert rows["PX4 v1.15 lockstep chain (paper_px4)"][0] == "5.00x RT"
+    failed = {a for a, _, _ in table_rows({**bench, "px4": {"status": "failed", "error": "no PX4"}})}
+    assert not any("PX4" in a for a in failed)
