@@ -56,7 +56,11 @@ ODOMETRY last (so a step's ODOMETRY closes it).
 The messages of every step (HIL_SENSOR, HIL_GPS, HIL_STATE_QUATERNION,
 ODOMETRY, ESC_STATUS) are packed straight into their wire layout
 (``MavlinkConnection.send_fields``) from floats, without pymavlink's message
-objects: the same bytes (tests/test_lean_step.py), at ~1.5-5 us a message.
+objects: the same bytes (tests/test_lean_step.py), at ~1.5-5 us a message. On
+a compiled plant one kernel (``bridge.mavlink.hil_kernel``) frames the whole
+step, up to the first stream it does not pack (HEARTBEAT, ESC_INFO,
+BATTERY_STATUS: 1 Hz at most), and decodes a lone HIL_ACTUATOR_CONTROLS; the
+same bytes again, and the same statistics.
 What PX4 reads of them (v1.13 ``simulator_mavlink``): HIL_SENSOR and HIL_GPS
 (its sensors), ODOMETRY (vision/mocap odometry by ``estimator_type``),
 HIL_STATE_QUATERNION (ground truth for its log, at the interval it asks:
