@@ -12,9 +12,9 @@ same bytes as hil.py's Python path, field for field and rounding for rounding
 (tests/test_lean_step.py flies both). Unsigned links only; HEARTBEAT, ESC_INFO,
 BATTERY_STATUS (1 Hz at most) and signed links stay in Python.
 
-Conversions follow bridge.mavlink.units exactly: round half to even
-(Python's ``round``) then saturate; CPython's ``math.hypot`` (ported in
-controllers.px4_pid_kernel); float32 fields rounded to nearest.
+Conversions are bridge.mavlink.units' own (``saturate_int`` compiled; numba's
+``round`` of a float is Python's, ties to even), with CPython's ``math.hypot``
+(ported in controllers.px4_pid_kernel); float32 fields rounded to nearest.
 """
 
 from __future__ import annotations
@@ -27,16 +27,18 @@ from sim.jit import JIT_ENABLED, kernel, refresh_cache_on_change
 
 from .core import MAVLink_esc_status_message, mavlink2
 
+from . import units
+
 if JIT_ENABLED:
-    from controllers.outer_loop_kernel import _round_half_even
     from controllers.px4_pid_kernel import _hypot
     from sim import plant_kernel as PK
     from sim.motor import M_CURRENT, M_SPEED, M_VOLTAGE
-    from sim.sensors_kernel import O_N_GPS, O_N_IMU
+    from sim.sensors_kernel import O_N_GPS, O_N_IMU, _wrap_deg
 
-    refresh_cache_on_change(__file__, ("controllers/outer_loop_kernel.py", "controllers/px4_pid_kernel.py",
-                                       "sim/plant_kernel.py", "sim/motor.py", "sim/sensors_kernel.py",
-                                       "bridge/mavlink/units.py"))
+    refresh_cache_on_change(__file__, ("controllers/px4_pid_kernel.py", "sim/plant_kernel.py", "sim/motor.py",
+                                       "sim/sensors_kernel.py", "sim/sensors.py", "bridge/mavlink/units.py"))
+    # units.saturate_int itself, compiled (numba's round of a float is Python's: ties to even)
+    _sat = kernel(units.saturate_int)
 
 __all__ = ["KIND_STATE_QUATERNION", "KIND_RAW_RPM", "KIND_ESC_STATUS", "KIND_ODOMETRY", "KIND_OF_MSG",
            "H_SIZE", "SST_SIZE", "encode_step", "hil_params", "MAX_STEP_BYTES"]
@@ -79,11 +81,11 @@ MAX_STEP_BYTES = 4096  # a step's frames: HIL_SENSOR, HIL_GPS and the streams, e
 
 _S = math.sqrt(0.5)  # units.q_ned_frd_from_q_enu_flu
 _TWO_PI = 2.0 * math.pi  # units.rad_s_to_rpm
-_G0 = 9.80665  # units.G0_M_S2
+_G0 = units.G0_M_S2
 _FIELDS_IMU = (1 | 2 | 4) | (8 | 16 | 32)  # hil.FIELDS_ACCEL | FIELDS_GYRO
 _FIELDS_MAG = 64 | 128 | 256
 _FIELDS_BARO = 512 | 2048 | 4096
-_I16_LO, _I16_HI, _U16_HI, _I32_LO, _I32_HI, _U8_HI = -32768, 32767, 65535, -2147483648, 2147483647, 255
+_I16, _U16, _I32, _U8 = units.INT16, units.UINT16, units.INT32, units.UINT8
 _FRAME_LOCAL_NED, _FRAME_BODY_FRD = 1, 12  # MAV_FRAME_*
 if (mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_BODY_FRD) != (_FRAME_LOCAL_NED, _FRAME_BODY_FRD):
     raise RuntimeError("pymavlink's MAV_FRAME values are not the ones hil_kernel packs")
@@ -105,30 +107,12 @@ def hil_params(config, home, n_motors: int) -> np.ndarray:
 
 # ----------------------------------------------------------------------------- conversions (bridge.mavlink.units)
 @kernel
-def _sat(x, lo, hi, nan_value):
-    """units.saturate_int."""
-    if x != x:
-        return nan_value
-    if x >= hi:
-        return hi
-    if x <= lo:
-        return lo
-    return int(_round_half_even(x))
-
-
-@kernel
-def _wrap_deg(a):
-    """sim.sensors._wrap_deg."""
-    return a if -180.0 <= a < 180.0 else (a + 180.0) % 360.0 - 180.0
-
-
-@kernel
 def _cog_cdeg(vn, ve):
     """units.course_over_ground_cdeg (minimum speed 0.1 m/s)."""
     if not (_hypot(vn, ve) >= 0.1):
         return 65535
     c = math.degrees(math.atan2(ve, vn)) % 360.0
-    cd = int(_round_half_even(c * 100.0))
+    cd = round(c * 100.0)
     return 0 if cd >= 36000 else cd
 
 
@@ -278,18 +262,18 @@ def encode_step(tx, t_us, epoch_us, seq, plan, n_plan, SST, sout, acc, X, M, H, 
         vn, ve, vd = sout[24], sout[23], -sout[25]
         ground = _hypot(vn, ve)
         i = _put_uint(pay, 0, epoch_us + t_us, 8)
-        i = _put_uint(pay, i, _sat(sout[20] * 1e7, _I32_LO, _I32_HI, 0), 4)
-        i = _put_uint(pay, i, _sat(sout[21] * 1e7, _I32_LO, _I32_HI, 0), 4)
-        i = _put_uint(pay, i, _sat(sout[22] * 1000.0, _I32_LO, _I32_HI, 0), 4)
-        i = _put_uint(pay, i, _sat(sout[26] * 100.0, 0, _U16_HI, 65535), 2)
-        i = _put_uint(pay, i, _sat(sout[27] * 100.0, 0, _U16_HI, 65535), 2)
-        i = _put_uint(pay, i, _sat(ground * 100.0, 0, _U16_HI, 0), 2)
-        i = _put_uint(pay, i, _sat(vn * 100.0, _I16_LO, _I16_HI, 0), 2)
-        i = _put_uint(pay, i, _sat(ve * 100.0, _I16_LO, _I16_HI, 0), 2)
-        i = _put_uint(pay, i, _sat(vd * 100.0, _I16_LO, _I16_HI, 0), 2)
+        i = _put_uint(pay, i, _sat(sout[20] * 1e7, _I32, 0), 4)
+        i = _put_uint(pay, i, _sat(sout[21] * 1e7, _I32, 0), 4)
+        i = _put_uint(pay, i, _sat(sout[22] * 1000.0, _I32, 0), 4)
+        i = _put_uint(pay, i, _sat(sout[26] * 100.0, _U16, 65535), 2)
+        i = _put_uint(pay, i, _sat(sout[27] * 100.0, _U16, 65535), 2)
+        i = _put_uint(pay, i, _sat(ground * 100.0, _U16, 0), 2)
+        i = _put_uint(pay, i, _sat(vn * 100.0, _I16, 0), 2)
+        i = _put_uint(pay, i, _sat(ve * 100.0, _I16, 0), 2)
+        i = _put_uint(pay, i, _sat(vd * 100.0, _I16, 0), 2)
         i = _put_uint(pay, i, _cog_cdeg(vn, ve), 2)
         pay[i] = int(sout[28]) & 0xFF
-        pay[i + 1] = _sat(float(int(sout[29])), 0, _U8_HI, 0)
+        pay[i + 1] = _sat(float(int(sout[29])), _U8, 0)
         pay[i + 2] = 0
         pay[i + 3] = 0
         pay[i + 4] = 0
@@ -314,7 +298,7 @@ def encode_step(tx, t_us, epoch_us, seq, plan, n_plan, SST, sout, acc, X, M, H, 
             else:
                 lat = lon = alt = 0.0
             sx, sy, sz = vx - X[PK.X_WIND], vy - X[PK.X_WIND + 1], vz - X[PK.X_WIND + 2]
-            tas = _sat(math.sqrt(sx * sx + sy * sy + sz * sz) * 100.0, 0, _U16_HI, 0)
+            tas = _sat(math.sqrt(sx * sx + sy * sy + sz * sz) * 100.0, _U16, 0)
             i = _put_uint(pay, 0, t_us, 8)
             i = _put_f32(pay, i, nw, f4, u4)
             i = _put_f32(pay, i, nx, f4, u4)
@@ -323,17 +307,17 @@ def encode_step(tx, t_us, epoch_us, seq, plan, n_plan, SST, sout, acc, X, M, H, 
             i = _put_f32(pay, i, x[10], f4, u4)
             i = _put_f32(pay, i, -x[11], f4, u4)
             i = _put_f32(pay, i, -x[12], f4, u4)
-            i = _put_uint(pay, i, _sat(lat * 1e7, _I32_LO, _I32_HI, 0), 4)
-            i = _put_uint(pay, i, _sat(lon * 1e7, _I32_LO, _I32_HI, 0), 4)
-            i = _put_uint(pay, i, _sat(alt * 1000.0, _I32_LO, _I32_HI, 0), 4)
-            i = _put_uint(pay, i, _sat(vy * 100.0, _I16_LO, _I16_HI, 0), 2)
-            i = _put_uint(pay, i, _sat(vx * 100.0, _I16_LO, _I16_HI, 0), 2)
-            i = _put_uint(pay, i, _sat(-vz * 100.0, _I16_LO, _I16_HI, 0), 2)
+            i = _put_uint(pay, i, _sat(lat * 1e7, _I32, 0), 4)
+            i = _put_uint(pay, i, _sat(lon * 1e7, _I32, 0), 4)
+            i = _put_uint(pay, i, _sat(alt * 1000.0, _I32, 0), 4)
+            i = _put_uint(pay, i, _sat(vy * 100.0, _I16, 0), 2)
+            i = _put_uint(pay, i, _sat(vx * 100.0, _I16, 0), 2)
+            i = _put_uint(pay, i, _sat(-vz * 100.0, _I16, 0), 2)
             i = _put_uint(pay, i, tas, 2)
             i = _put_uint(pay, i, tas, 2)
-            i = _put_uint(pay, i, _sat(ay / _G0 * 1000.0, _I16_LO, _I16_HI, 0), 2)
-            i = _put_uint(pay, i, _sat(ax / _G0 * 1000.0, _I16_LO, _I16_HI, 0), 2)
-            i = _put_uint(pay, i, _sat(-az / _G0 * 1000.0, _I16_LO, _I16_HI, 0), 2)
+            i = _put_uint(pay, i, _sat(ay / _G0 * 1000.0, _I16, 0), 2)
+            i = _put_uint(pay, i, _sat(ax / _G0 * 1000.0, _I16, 0), 2)
+            i = _put_uint(pay, i, _sat(-az / _G0 * 1000.0, _I16, 0), 2)
             pos = _frame(tx, pos, pay, _LEN_HSQ, _ID_HSQ, _X_HSQ, seq + frames, H)
             frames += 1
         elif kind == KIND_RAW_RPM:
@@ -346,7 +330,7 @@ def encode_step(tx, t_us, epoch_us, seq, plan, n_plan, SST, sout, acc, X, M, H, 
             # a quad's one ESC_STATUS: time_usec, rpm[4], voltage[4], current[4], index
             i = _put_uint(pay, 0, t_us, 8)
             for k in range(4):
-                i = _put_uint(pay, i, _sat(M[M_SPEED, k] * 60.0 / _TWO_PI, _I32_LO, _I32_HI, 0), 4)
+                i = _put_uint(pay, i, _sat(M[M_SPEED, k] * 60.0 / _TWO_PI, _I32, 0), 4)
             for k in range(4):
                 i = _put_f32(pay, i, M[M_VOLTAGE, k], f4, u4)
             for k in range(4):
