@@ -62,6 +62,35 @@ def _canvas(figsize: tuple[float, float]) -> Figure:
     return fig
 
 
+_IN_VIEW_LOCATOR: Any = None
+
+
+def _in_view_locator() -> Any:
+    """A fresh matplotlib AutoLocator that returns only the ticks inside the view.
+
+    The stock locator also returns the steps just outside the view, and the axis builds a full
+    tick (three lines, two texts) for each of them only to skip it at drawing: a quarter of the
+    ticks built for the paper run's figures (1199 -> 915), ~4 % of their CPU. The ticks drawn, their
+    labels and their format are the same: the PNGs are the same bytes (tests/test_figures_fast.py).
+    """
+    global _IN_VIEW_LOCATOR
+    if _IN_VIEW_LOCATOR is None:
+        from matplotlib.ticker import AutoLocator
+
+        class InViewLocator(AutoLocator):
+            def __call__(self) -> Any:
+                vmin, vmax = self.axis.get_view_interval()
+                locs = np.asarray(self.tick_values(vmin, vmax))
+                lo, hi = min(vmin, vmax), max(vmin, vmax)
+                if not hi > lo:
+                    return locs
+                tol = (hi - lo) * 1e-9  # looser than the axis' own 1e-10: every tick it would draw stays
+                return locs[(locs >= lo - tol) & (locs <= hi + tol)]
+
+        _IN_VIEW_LOCATOR = InViewLocator
+    return _IN_VIEW_LOCATOR()
+
+
 def _import_matplotlib() -> None:
     """Import what figures need, before forking workers, so that each does not import it again."""
     from matplotlib.backends import backend_agg  # noqa: F401
@@ -146,6 +175,9 @@ def _new_figure(rows: int, cols: int, title: str, width: float | None = None) ->
     # Fixed margins, not constrained layout: the layout solver cost ~40 % of the drawing time.
     fig = _canvas((width or 4.2 * cols, 2.9 * rows + 0.5))
     axes = np.atleast_2d(fig.subplots(rows, cols, squeeze=False))
+    for a in axes.flat:
+        a.xaxis.set_major_locator(_in_view_locator())
+        a.yaxis.set_major_locator(_in_view_locator())
     top = 1.0 - 0.55 / (2.9 * rows + 0.5)
     fig.subplots_adjust(left=0.08 if cols > 1 else 0.1, right=0.98, bottom=0.55 / (2.9 * rows + 0.5) + 0.04,
                         top=top - 0.02, wspace=0.38, hspace=0.42)
@@ -524,6 +556,17 @@ def _fork_is_safe() -> bool:
 _FORKED: tuple[Any, ...] | None = None  # (jobs, log, out, tel) for the forked children, set only while drawing
 
 
+def _worker_init() -> None:
+    """A drawing child collects no garbage: a figure is ~10 MB of reference cycles that only the
+    collector would free, and the child is ended (not exited) after its share of one
+    ``write_plots`` call (at most the 12 figures, ~120 MB), so collecting them, and scanning the
+    heap it inherited, is ~10-15 % of its CPU spent for nothing (the paper run's figures: 3.25 ->
+    2.78 s of children CPU with the in-view ticks)."""
+    import gc
+
+    gc.disable()
+
+
 def _draw_job(i: int) -> FigureResult:
     assert _FORKED is not None
     jobs, log, out, tel = _FORKED
@@ -538,7 +581,7 @@ def _draw_forked(jobs: list[tuple[str, FigFn]], log: Mapping[str, np.ndarray], o
     global _FORKED
     _FORKED = (jobs, log, out, tel)
     try:
-        with multiprocessing.get_context("fork").Pool(n) as pool:
+        with multiprocessing.get_context("fork").Pool(n, initializer=_worker_init) as pool:
             # one figure a task, dearest first, so that the workers finish together; results in FIGURES order
             order = sorted(range(len(jobs)), key=lambda i: -_FIGURE_COST.get(jobs[i][0], 1.0))
             got = dict(zip(order, pool.map(_draw_job, order, chunksize=1)))
