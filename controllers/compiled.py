@@ -45,14 +45,17 @@ class Compiled:
         cmd = controller.cmd if hasattr(controller, "cmd") else None
         n = len(cmd.u) if cmd is not None else int(getattr(controller, "n_rotors", getattr(controller, "n", 4)))
         self.n = n
-        self.cmd = ActuatorCommand.zeros(n, cmd.esc_mode if cmd is not None else getattr(controller, "esc_mode",
-                                                                                         "speed_loop"))
         self._m = np.zeros(MEAS_SIZE + n)
         self._r = np.zeros(REF_SIZE)
-        self._c = np.zeros(cmd_size(n))
+        self._c = c = np.zeros(cmd_size(n))
         self._names = tuple(controller.telemetry_names())
         self._tel = np.zeros(len(self._names))
-        self._at = (cmd_u(n), cmd_U(n), cmd_omega_ref(n), cmd_saturated(n))
+        self._at = iu, iU, iw, isat = (cmd_u(n), cmd_U(n), cmd_omega_ref(n), cmd_saturated(n))
+        # the command's arrays are views into the kernel's CMD array (no copies per step); saturated is bool
+        self.cmd = ActuatorCommand(u=c[iu:iu + n], esc_mode=cmd.esc_mode if cmd is not None else
+                                   getattr(controller, "esc_mode", "speed_loop"), U=c[iU:iU + 4],
+                                   rotor_speed_ref_rad_s=c[iw:iw + n], saturated=np.zeros(n, dtype=bool))
+        self._c_sat = c[isat:isat + n]
         self._step(self.P.copy(), self.S.copy(), self._m, self._r, 0.0, self._c, self._tel)  # compile or load now
         self._c[:] = 0.0
         self._tel[:] = 0.0
@@ -69,18 +72,29 @@ class Compiled:
         """The last step's telemetry (the array is reused between calls)."""
         return self._tel
 
+    @property
+    def meas_array(self) -> np.ndarray:
+        """The flat MEAS array (controllers.kernel_layout) ``step`` fills from its FrameMeasurement and the
+        kernel reads: a caller that keeps its measurement in it (views) steps with ``step_filled``."""
+        return self._m
+
+    @property
+    def ref_array(self) -> np.ndarray:
+        """The flat REF array ``step`` fills from its FlatReference (see ``meas_array``)."""
+        return self._r
+
     def step(self, meas: FrameMeasurement, ref: FlatReference, t_s: float) -> ActuatorCommand:
         """The class's ``step`` (the same command instance every call: copy what you keep)."""
         self._fill_meas(self._m, meas)
         self._fill_ref(self._r, ref)
-        c, n = self._c, self.n
-        self._step(self.P, self.S, self._m, self._r, float(t_s), c, self._tel)
-        iu, iU, iw, isat = self._at
+        return self.step_filled(t_s)
+
+    def step_filled(self, t_s: float) -> ActuatorCommand:
+        """``step`` on what ``meas_array`` and ``ref_array`` hold now (filled by the caller, as
+        ``fill_meas``/``fill_ref`` would): the companion's per-step path, without the copies."""
+        self._step(self.P, self.S, self._m, self._r, float(t_s), self._c, self._tel)
         cmd = self.cmd
-        cmd.u[:] = c[iu:iu + n]
-        cmd.U[:] = c[iU:iU + 4]
-        cmd.rotor_speed_ref_rad_s[:] = c[iw:iw + n]
-        cmd.saturated[:] = c[isat:isat + n] != 0.0
+        np.not_equal(self._c_sat, 0.0, out=cmd.saturated)
         return cmd
 
 

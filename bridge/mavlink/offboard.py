@@ -89,15 +89,33 @@ autopilot at the vehicle time of the ODOMETRY that triggered it: against the
 mock autopilot in lockstep the whole run is deterministic (byte-identical
 logs); against PX4 a command waits one control period at most. Only retries,
 TIMESYNC and the link timeout use the host clock.
+
+Cost (the lean step, ``lean=True`` with numba). A control step is one datagram
+in (ODOMETRY, ESC_STATUS, EXTENDED_SYS_STATE and the streams due) and one
+setpoint out. One kernel frames and decodes such a datagram when it is nothing
+but good unsigned MAVLink 2 frames of ids the companion only counts or reads
+here; anything else (a heartbeat, an ACK, a signed link, anything malformed)
+goes whole to the parser as before. The measurement, the reference
+(controllers.reference_kernel), the compiled controller (on its own flat
+arrays: controllers.compiled ``step_filled``), PX4's mixer inverted, the
+setpoint's frame and the log row are kernels or numpy calls on preallocated
+arrays, with the floating-point operations of the Python they replace (the
+norm, the twist's rotation and the mixer's inverse stay numpy's BLAS calls);
+no pymavlink message objects, no per-field Python. ``serve_offboard`` waits in
+``recvfrom`` itself (SO_RCVTIMEO) when its next timer is far, in ``poll`` when
+it is near: one system call in, one out per step. tests/test_offboard_lean.py
+flies the lean and the generic companion on the same input: the same bytes out,
+the same log.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
-import selectors
+import select
 import signal
 import socket
+import struct
 import sys
 import threading
 import time
@@ -108,12 +126,15 @@ from typing import Any, Literal
 
 import numpy as np
 
+from controllers.kernel_layout import (M_EUL, M_HAS_ROTOR, M_LANDED, M_POS, M_RATES, M_ROTOR, M_VEL, MEAS_SIZE,
+                                       R_POS, R_VEL, R_YAW, R_YAW_ACC, R_YAW_RATE, REF_SIZE)
 from controllers.types import ActuatorCommand, FlatReference, FrameMeasurement
-from sim.frames import euler_to_quat, quat_conjugate, quat_multiply, quat_to_euler, quat_to_rotation
+from sim.frames import euler_to_quat, quat_conjugate, quat_multiply, quat_to_rotation
+from sim.jit import JIT_ENABLED, kernel, refresh_cache_on_change
 from sim.params import VehicleParams
 
 from . import units
-from .core import MAVLINK_MSG_ID_ESC_STATUS, MavlinkConnection, SigningConfig, mavlink2
+from .core import MAVLINK_MSG_ID_ESC_STATUS, MAVLink_esc_status_message, MavlinkConnection, SigningConfig, mavlink2
 
 m = mavlink2
 
@@ -130,6 +151,324 @@ _ATTITUDE_IGNORE = 128
 _SET_ACTUATOR_CONTROL_TARGET = m.MAVLink_set_actuator_control_target_message
 _SET_ATTITUDE_TARGET = m.MAVLink_set_attitude_target_message
 _isfinite = math.isfinite
+
+# ----------------------------------------------------------------------------- the lean step (kernels)
+# Per ODOMETRY the companion takes one datagram (ODOMETRY, ESC_STATUS, EXTENDED_SYS_STATE and whatever
+# streams are due) and answers one setpoint. The kernels below frame and decode such a datagram, turn the
+# ODOMETRY into the measurement, invert the mixer and pack the setpoint and the log row, with the same
+# floating-point operations as the Python they replace (tests/test_offboard_lean.py flies both). What
+# they do not take (a v1 or signed frame, a message the companion acts on besides those three, anything
+# malformed) goes whole to the parser (MavlinkConnection), as every datagram did before. The numpy BLAS
+# calls of the Python path (the quaternion's norm, the twist's rotation, the mixer's inverse) stay numpy
+# calls: their summation order is the library's.
+# numba freezes the layout constants this file takes from kernel_layout; a change there must recompile (sim.jit).
+refresh_cache_on_change(__file__, ("controllers/kernel_layout.py",))
+
+_K_FALLBACK, _K_IGNORE, _K_ODOMETRY, _K_ESC, _K_EXT_STATE = 0, 1, 2, 3, 4  # what _scan_datagram does per id
+_ID_ODOM, _X_ODOM = 331, 91
+_ID_ESC, _X_ESC = 291, 10
+_ID_EXT, _X_EXT = 245, 130
+_ID_SACT, _X_SACT, _LEN_SACT = 139, 168, 43
+_ID_SATT, _X_SATT, _LEN_SATT = 82, 49, 39
+for _cls, _id, _x in ((m.MAVLink_odometry_message, _ID_ODOM, _X_ODOM), (MAVLink_esc_status_message, _ID_ESC, _X_ESC),
+                      (m.MAVLink_extended_sys_state_message, _ID_EXT, _X_EXT),
+                      (_SET_ACTUATOR_CONTROL_TARGET, _ID_SACT, _X_SACT), (_SET_ATTITUDE_TARGET, _ID_SATT, _X_SATT)):
+    if (_cls.id, _cls.crc_extra) != (_id, _x):
+        raise RuntimeError(f"pymavlink's {_cls.msgname} is not the one the companion's kernels frame")
+if (_SET_ACTUATOR_CONTROL_TARGET.unpacker.format, _SET_ATTITUDE_TARGET.unpacker.format,
+        m.MAVLink_odometry_message.unpacker.format, MAVLink_esc_status_message.unpacker.format) != (
+        "<Q8fBBB", "<I4fffffBBB", "<Qfff4fffffff21f21fBBBBb", "<Q4i4f4fB"):
+    raise RuntimeError("pymavlink's wire layouts are not the ones the companion's kernels use")
+# Ids whose frames the companion acts on in Python beyond the three hot ones: a datagram with one goes to
+# the parser. Every other known id is only counted (and keeps the link alive), as _on_message does.
+_ACTED_ON = (m.MAVLINK_MSG_ID_HEARTBEAT, m.MAVLINK_MSG_ID_COMMAND_ACK, m.MAVLINK_MSG_ID_SYS_STATUS,
+             m.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, m.MAVLINK_MSG_ID_TIMESYNC, m.MAVLINK_MSG_ID_STATUSTEXT)
+_MAX_FRAMES = 64  # frames per datagram the kernel takes (PX4's bursts are far fewer)
+# V columns of a decoded ODOMETRY: x, y, z, q[4], vx, vy, vz, rollspeed, pitchspeed, yawspeed, child_frame_id,
+# all of the first 13 finite (1.0 / 0.0). ESC_STATUS: rpm[4] as rad/s, index. EXTENDED_SYS_STATE: landed_state.
+_V_CHILD, _V_FINITE, _V_ESC_INDEX = 13, 14, 4
+_V_COLS = 16
+
+
+def _crc_table() -> np.ndarray:
+    """CRC-16/MCRF4XX (X.25) of one byte from crc 0, per byte value: the table form of its bit steps."""
+    t = np.zeros(256, dtype=np.int64)
+    for v in range(256):
+        tmp = v
+        tmp = (tmp ^ (tmp << 4)) & 0xFF
+        t[v] = ((tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
+    return t
+
+
+_CRC_TABLE = _crc_table()  # a constant of the kernels (numba freezes global arrays)
+
+
+@kernel
+def _crc_x25(b, start, end, extra):
+    """MAVLink's CRC-16/MCRF4XX of b[start:end], then the CRC_EXTRA byte."""
+    crc = 0xFFFF
+    for k in range(start, end):
+        crc = (crc >> 8) ^ _CRC_TABLE[(b[k] ^ crc) & 0xFF]
+    return (crc >> 8) ^ _CRC_TABLE[(extra ^ crc) & 0xFF]
+
+
+@kernel
+def _pay_u(b, p, plen, off, nbytes):
+    """Unsigned little-endian field at payload offset ``off`` (MAVLink 2's truncated zeros restored)."""
+    v = np.uint64(0)
+    for k in range(nbytes):
+        if off + k < plen:
+            v |= np.uint64(b[p + off + k]) << np.uint64(8 * k)
+    return v
+
+
+@kernel
+def _pay_f32(b, p, plen, off, f4, u4):
+    u4[0] = np.uint32(_pay_u(b, p, plen, off, 4))
+    return np.float64(f4[0])
+
+
+@kernel
+def _scan_datagram(data, n, kinds, extras, maxlens, F, V, T, f4, u4):
+    """Frame and decode one datagram that is nothing but unsigned MAVLink 2 frames of ids the companion
+    takes here (``kinds``), each with a good CRC; the number of frames, or -1 for anything else (the parser
+    takes it then). F[j] = msgid, seq, sysid, compid, frame length, kind; V[j], T[j] (time_usec) decoded."""
+    i = 0
+    k = 0
+    nk = kinds.shape[0]
+    while i < n:
+        if k == F.shape[0] or n - i < 12 or data[i] != 0xFD:
+            return -1
+        plen = data[i + 1]
+        if plen == 0 or data[i + 2] != 0:  # empty (not a frame start for the parser) or signed / unknown flags
+            return -1
+        msgid = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+        if msgid >= nk:
+            return -1
+        kind = kinds[msgid]
+        if kind == _K_FALLBACK or plen > maxlens[msgid]:
+            return -1
+        end = i + 10 + plen
+        if end + 2 > n:
+            return -1
+        if _crc_x25(data, i + 1, end, extras[msgid]) != (data[end] | (data[end + 1] << 8)):
+            return -1
+        F[k, 0] = msgid
+        F[k, 1] = data[i + 4]
+        F[k, 2] = data[i + 5]
+        F[k, 3] = data[i + 6]
+        F[k, 4] = plen + 12
+        F[k, 5] = kind
+        p = i + 10
+        if kind == _K_ODOMETRY:
+            # wire order: time_usec Q, x, y, z, q[4], vx, vy, vz, rollspeed, pitchspeed, yawspeed (f), ...,
+            # frame_id B (228), child_frame_id B (229)
+            T[k] = _pay_u(data, p, plen, 0, 8)
+            finite = 1.0
+            for c in range(13):
+                x = _pay_f32(data, p, plen, 8 + 4 * c, f4, u4)
+                V[k, c] = x
+                if not math.isfinite(x):
+                    finite = 0.0
+            V[k, _V_CHILD] = np.float64(_pay_u(data, p, plen, 229, 1))
+            V[k, _V_FINITE] = finite
+        elif kind == _K_ESC:
+            # wire order: time_usec Q, rpm 4i, voltage 4f, current 4f, index B (56)
+            T[k] = _pay_u(data, p, plen, 0, 8)
+            for c in range(4):
+                r = np.int64(_pay_u(data, p, plen, 8 + 4 * c, 4))
+                if r >= 2147483648:
+                    r -= 4294967296
+                V[k, c] = np.float64(r) * 2.0 * math.pi / 60.0  # units.rpm_to_rad_s
+            V[k, _V_ESC_INDEX] = np.float64(_pay_u(data, p, plen, 56, 1))
+        elif kind == _K_EXT_STATE:
+            V[k, 0] = np.float64(_pay_u(data, p, plen, 1, 1))  # vtol_state B, landed_state B
+        k += 1
+        i = end + 2
+    return k
+
+
+@kernel
+def _odometry_rotation(odo, nrm, qn, R, v, out):
+    """The normalised quaternion (NED/FRD), its rotation matrix (sim.frames.quat_to_rotation) and the twist;
+    ``out`` (where numpy puts R @ v) cleared, as a fresh array for the product."""
+    for k in range(4):
+        qn[k] = odo[3 + k] / nrm
+    w, x, y, z = qn[0], qn[1], qn[2], qn[3]
+    R[0, 0] = 1 - 2 * (y * y + z * z)
+    R[0, 1] = 2 * (x * y - w * z)
+    R[0, 2] = 2 * (x * z + w * y)
+    R[1, 0] = 2 * (x * y + w * z)
+    R[1, 1] = 1 - 2 * (x * x + z * z)
+    R[1, 2] = 2 * (y * z - w * x)
+    R[2, 0] = 2 * (x * z - w * y)
+    R[2, 1] = 2 * (y * z + w * x)
+    R[2, 2] = 1 - 2 * (x * x + y * y)
+    v[0] = odo[7]
+    v[1] = odo[8]
+    v[2] = odo[9]
+    for k in range(3):
+        out[k] = 0.0
+
+
+@kernel
+def _odometry_measure(odo, qn, v, o, M, q_out):
+    """ODOMETRY (local NED, twist ``v`` already in NED) -> the internal-frame measurement in M (MEAS layout):
+    NED -> ENU, FRD -> FLU (units.q_enu_flu_from_q_ned_frd, sim.frames.quat_to_euler)."""
+    M[M_POS] = odo[1] + o[0]
+    M[M_POS + 1] = odo[0] + o[1]
+    M[M_POS + 2] = -odo[2] + o[2]
+    M[M_VEL] = v[1]
+    M[M_VEL + 1] = v[0]
+    M[M_VEL + 2] = -v[2]
+    s = math.sqrt(0.5)  # units._S
+    w0, x0, y0, z0 = qn[0], qn[1], qn[2], qn[3]
+    w, x, y, z = s * (w0 + z0), s * (x0 + y0), s * (x0 - y0), s * (w0 - z0)
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    q_out[0] = w
+    q_out[1] = x
+    q_out[2] = y
+    q_out[3] = z
+    M[M_EUL] = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    sn = 2 * (w * y - z * x)
+    M[M_EUL + 1] = math.asin(1.0 if sn > 1.0 else (-1.0 if sn < -1.0 else sn))
+    M[M_EUL + 2] = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    M[M_RATES] = odo[10]
+    M[M_RATES + 1] = -odo[11]
+    M[M_RATES + 2] = -odo[12]
+
+
+@kernel
+def _thrusts(u, f, rel, out):
+    """Px4Mixer.output_to_thrust of each output (the relative thrusts unmix inverts); ``out`` (where numpy
+    puts the inverse's product) cleared."""
+    for i in range(rel.shape[0]):
+        x = u[i]
+        rel[i] = f * x * x + (1.0 - f) * x
+    for i in range(out.shape[0]):
+        out[i] = 0.0
+
+
+@kernel
+def _any(a):
+    for i in range(a.shape[0]):
+        if a[i]:
+            return True
+    return False
+
+
+@kernel
+def _actuator_setpoint(x, tab, sp):
+    """Px4Mixer.reproducible of the unmixed demand x (roll, pitch, yaw, thrust; tab: the mixer's roll,
+    pitch, yaw, thrust columns) and the setpoint clipped as _step_controller clips it, into sp."""
+    r, p, y, t = x[0], x[1], x[2], x[3]
+    eps = 1e-12
+    ok = True
+    if abs(r) > 1.0 + eps or abs(p) > 1.0 + eps or abs(y) > 1.0 + eps or not (-eps <= t <= 1.0 + eps):
+        ok = False
+    else:
+        for i in range(tab.shape[1]):
+            partial = r * tab[0, i] + p * tab[1, i] + t * tab[3, i]
+            full = partial + y * tab[2, i]
+            if not (-eps <= partial <= 1.0 + eps and -eps <= full <= 1.0 + eps):
+                ok = False
+                break
+    sp[0] = -1.0 if r < -1.0 else 1.0 if r > 1.0 else r
+    sp[1] = -1.0 if p < -1.0 else 1.0 if p > 1.0 else p
+    sp[2] = -1.0 if y < -1.0 else 1.0 if y > 1.0 else y
+    sp[3] = 0.0 if t < 0.0 else 1.0 if t > 1.0 else t
+    return ok
+
+
+@kernel
+def _put_f32(b, i, x, f4, u4):
+    f4[0] = x  # round to nearest float32, as struct.pack("<f")
+    v = u4[0]
+    for k in range(4):
+        b[i + k] = (v >> (8 * k)) & 0xFF
+
+
+@kernel
+def _pack_setpoint(tx, rates, t, s0, s1, s2, s3, seq, sysid, compid, ts, tc, f4, u4):
+    """SET_ACTUATOR_CONTROL_TARGET (or, ``rates``, SET_ATTITUDE_TARGET) as MavlinkConnection.send_fields
+    frames it on an unsigned link, into tx; the frame's length, or -1 (a value float32 cannot hold: the
+    caller packs it in Python, which refuses it)."""
+    for x in (s0, s1, s2, s3):
+        if math.isfinite(x) and not math.isfinite(np.float64(np.float32(x))):
+            return -1
+    pay = tx[10:]
+    if rates:
+        # time_boot_ms I, q[4], body rates (3), thrust (f), target_system, target_component, type_mask (B)
+        plen, msgid, extra = _LEN_SATT, _ID_SATT, _X_SATT
+        tm = (t // 1000) & 0xFFFFFFFF
+        for k in range(4):
+            pay[k] = (tm >> (8 * k)) & 0xFF
+        _put_f32(pay, 4, 1.0, f4, u4)
+        _put_f32(pay, 8, 0.0, f4, u4)
+        _put_f32(pay, 12, 0.0, f4, u4)
+        _put_f32(pay, 16, 0.0, f4, u4)
+        _put_f32(pay, 20, s0, f4, u4)
+        _put_f32(pay, 24, s1, f4, u4)
+        _put_f32(pay, 28, s2, f4, u4)
+        _put_f32(pay, 32, s3, f4, u4)
+        pay[36] = ts
+        pay[37] = tc
+        pay[38] = _ATTITUDE_IGNORE
+    else:
+        # time_usec Q, controls[8] (f), group_mlx, target_system, target_component (B)
+        plen, msgid, extra = _LEN_SACT, _ID_SACT, _X_SACT
+        for k in range(8):
+            pay[k] = (t >> (8 * k)) & 0xFF
+        _put_f32(pay, 8, s0, f4, u4)
+        _put_f32(pay, 12, s1, f4, u4)
+        _put_f32(pay, 16, s2, f4, u4)
+        _put_f32(pay, 20, s3, f4, u4)
+        for k in range(24, 40):
+            pay[k] = 0
+        pay[40] = 0
+        pay[41] = ts
+        pay[42] = tc
+    n = plen
+    while n > 1 and pay[n - 1] == 0:  # MAVLink 2 drops trailing zeros (one byte kept)
+        n -= 1
+    tx[0] = 0xFD
+    tx[1] = n
+    tx[2] = 0
+    tx[3] = 0
+    tx[4] = seq
+    tx[5] = sysid
+    tx[6] = compid
+    tx[7] = msgid & 0xFF
+    tx[8] = (msgid >> 8) & 0xFF
+    tx[9] = (msgid >> 16) & 0xFF
+    end = 10 + n
+    crc = _crc_x25(tx, 1, end, extra)
+    tx[end] = crc & 0xFF
+    tx[end + 1] = crc >> 8
+    return end + 2
+
+
+@kernel
+def _log_row(row, t_s, t_us, M, RF, U, u, sp, sat, tel, tel_idx, n_fixed):
+    """_StepLog's row of one control step (the columns of _open_log)."""
+    row[0] = t_s
+    row[1] = t_us
+    for k in range(3):
+        row[2 + k] = M[M_POS + k]
+        row[5 + k] = RF[R_POS + k]
+        row[8 + k] = M[M_VEL + k]
+        row[11 + k] = M[M_EUL + k]
+        row[14 + k] = M[M_RATES + k]
+        row[30 + k] = RF[R_VEL + k]
+    for k in range(4):
+        row[17 + k] = U[k]
+        row[21 + k] = u[k] if k < u.shape[0] else np.nan
+        row[25 + k] = sp[k]
+    row[29] = 1.0 if _any(sat) else 0.0
+    row[33] = RF[R_YAW]
+    for k in range(tel_idx.shape[0]):
+        row[n_fixed + k] = tel[tel_idx[k]]
 
 
 @dataclass(frozen=True)
@@ -250,16 +589,67 @@ class _PendingCommand:
     tries: int = 1
 
 
+class _RxTables:
+    """_scan_datagram's per-id tables for a dialect: what to do with a frame (_K_*), its CRC_EXTRA, its
+    largest payload; and the names the parser counts frames under."""
+
+    _cache: dict[tuple[int, int], "_RxTables"] = {}
+
+    def __init__(self, mavlink_map: dict[int, Any]) -> None:
+        size = min(max(mavlink_map) + 1, 1 << 16)  # larger ids: the parser's
+        self.kinds = np.zeros(size, dtype=np.int8)
+        self.extras = np.zeros(size, dtype=np.uint8)
+        self.maxlens = np.zeros(size, dtype=np.int16)
+        self.names: dict[int, str] = {}
+        special = {m.MAVLINK_MSG_ID_ODOMETRY: _K_ODOMETRY, MAVLINK_MSG_ID_ESC_STATUS: _K_ESC,
+                   m.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: _K_EXT_STATE}
+        for msgid, cls in mavlink_map.items():
+            if msgid >= size or msgid in _ACTED_ON:
+                continue
+            self.kinds[msgid] = special.get(msgid, _K_IGNORE)
+            self.extras[msgid] = cls.crc_extra & 0xFF
+            self.maxlens[msgid] = cls.unpacker.size
+            self.names[msgid] = cls.msgname
+
+    @classmethod
+    def get(cls, conn: MavlinkConnection) -> "_RxTables":
+        mp = conn.dialect.mavlink_map
+        key = (id(mp), len(mp))
+        t = cls._cache.get(key)
+        if t is None:
+            t = cls._cache[key] = cls(mp)
+        return t
+
+
+def _reference_kernel(reference: Any) -> tuple[np.ndarray | None, Callable | None]:
+    """(packed reference, controllers.reference_kernel.reference_sample) when the kernel covers it."""
+    if not JIT_ENABLED:
+        return None, None
+    try:
+        from controllers.reference_kernel import pack_reference, reference_sample
+
+        return pack_reference(reference), reference_sample
+    except (ImportError, NotImplementedError, AttributeError, TypeError, ValueError):
+        return None, None
+
+
 class OffboardCompanion:
     """Sans-IO companion; see the module docstring."""
 
     def __init__(self, config: OffboardConfig, controller: Any, reference: Any, nominal: VehicleParams,
                  now_us: int = 0, on_step: Callable[[StepRecord], None] | None = None,
-                 signing: SigningConfig | None = None) -> None:
+                 signing: SigningConfig | None = None, lean: bool = True) -> None:
         """``signing``: MAVLink 2 signing of the link (core.SigningConfig; the key stays out of ``config``,
         which is printed and stored): everything sent is signed, and only validly signed frames are taken
-        (unsigned, wrongly signed, replayed: dropped, counted in ``conn.statistics``)."""
+        (unsigned, wrongly signed, replayed: dropped, counted in ``conn.statistics``).
+
+        ``lean`` (with numba): the per-step work on the kernels above (the hot datagram decoded by one,
+        the measurement, reference, mixer inversion, setpoint frame and log row without Python per field;
+        a compiled controller stepped on its own arrays). False: every datagram through the parser and
+        pymavlink's message objects, the controller through ``step(meas, ref, t)``. The same bytes out
+        and the same log either way (tests/test_offboard_lean.py)."""
         self.config = cfg = config
+        self._lean = lean = bool(lean) and JIT_ENABLED
         self.controller, self.reference, self.nominal = controller, reference, nominal
         self.on_step = on_step
         self.conn = MavlinkConnection(cfg.system_id, cfg.component_id, signing=signing)
@@ -281,9 +671,45 @@ class OffboardCompanion:
         elif cfg.interface == "rates":
             raise ValueError("the rates interface needs a controller reporting phi_d_rad and theta_d_rad")
         self._q = np.array([1.0, 0.0, 0.0, 0.0])
-        self._meas = FrameMeasurement()
-        self._ref = FlatReference()
+        # The measurement and the reference live in flat arrays (controllers.kernel_layout) that the
+        # FrameMeasurement and FlatReference view: the compiled controller's own (controllers.compiled:
+        # step_filled, no copies per step), or the companion's for any other controller.
+        n_rot = af.n_rotors
+        M, Rf = getattr(controller, "meas_array", None), getattr(controller, "ref_array", None)
+        self._filled_step = (lean and hasattr(controller, "step_filled") and isinstance(M, np.ndarray)
+                             and isinstance(Rf, np.ndarray) and M.shape == (MEAS_SIZE + n_rot,)
+                             and Rf.shape == (REF_SIZE,) and M.dtype == Rf.dtype == np.float64)
+        if not self._filled_step:
+            M, Rf = np.zeros(MEAS_SIZE + n_rot), np.zeros(REF_SIZE)
+        self._M, self._R = M, Rf
+        self._meas = FrameMeasurement(position_m=M[M_POS:M_POS + 3], velocity_m_s=M[M_VEL:M_VEL + 3],
+                                      euler_rad=M[M_EUL:M_EUL + 3], body_rates_rad_s=M[M_RATES:M_RATES + 3])
+        self._ref = FlatReference(position_m=Rf[0:3], velocity_m_s=Rf[3:6], acceleration_m_s2=Rf[6:9],
+                                  jerk_m_s3=Rf[9:12])
+        self._ref_views = (self._ref.position_m, self._ref.velocity_m_s, self._ref.acceleration_m_s2,
+                           self._ref.jerk_m_s3)
+        # the reference on its kernel (controllers.reference_kernel), or None
+        self._ref_pack, self._ref_sample = _reference_kernel(reference) if lean else (None, None)
         self._origin = np.asarray(cfg.initial_position_m, dtype=float)
+        # the lean step's buffers (see the kernels above)
+        self._qn, self._Rq = np.zeros(4), np.zeros((3, 3))
+        self._v, self._vr = np.zeros(3), np.zeros(3)
+        self._odo_in = np.zeros(_V_COLS)  # an ODOMETRY the parser decoded, in the kernel's columns
+        self._f4 = np.zeros(1, dtype=np.float32)
+        self._u4 = self._f4.view(np.uint32)
+        self._tx = np.zeros(64, dtype=np.uint8)
+        self._sp = np.zeros(4)
+        self._rel, self._unmixed = np.zeros(4), np.zeros(4)
+        self._mix_tab = None
+        if lean and self._mixer is not None and self._mixer.n == 4 == n_rot:
+            mx = self._mixer
+            self._mix_tab = np.array([mx._roll, mx._pitch, mx._yaw, mx._thr], dtype=float)
+        self._rx = _RxTables.get(self.conn) if (lean and signing is None) else None
+        self._rx_F = np.zeros((_MAX_FRAMES, 6), dtype=np.int64)
+        self._rx_V = np.zeros((_MAX_FRAMES, _V_COLS))
+        self._rx_T = np.zeros(_MAX_FRAMES, dtype=np.uint64)
+        if JIT_ENABLED:
+            self._warm_up()
         self._next_hb_us = now_us
         self._next_ts_us = now_us
         self._ts_sent: dict[int, int] = {}  # ts1 [ns] -> host send time [us]
@@ -410,9 +836,59 @@ class OffboardCompanion:
 
     def receive_data(self, data: bytes, now_us: int) -> None:
         self._now_us = now_us
+        rx = self._rx
+        if rx is not None and len(data) >= 12 and data[0] == 0xFD and not self.conn.pending_bytes:
+            F = self._rx_F
+            k = _scan_datagram(data, len(data), rx.kinds, rx.extras, rx.maxlens, F, self._rx_V, self._rx_T,
+                               self._f4, self._u4)
+            if k > 0:
+                self._take_frames(F[:k].tolist(), now_us)
+                return
+        # anything else: the parser (malformed input dropped and counted there)
         self.conn.receive_data(data)
         for msg in self.conn.events():
             self._on_message(msg, now_us)
+
+    def _take_frames(self, frames: list[list[int]], now_us: int) -> None:
+        """The frames _scan_datagram decoded: counted as the parser counts them, then taken in order as
+        _on_message takes them."""
+        account, names = self.conn.account_frame, self._rx.names
+        for msgid, seq, sysid, compid, size, _kind in frames:
+            account(size, seq, sysid, compid, names[msgid])
+        V, T = self._rx_V, self._rx_T
+        for j, (_msgid, _seq, sysid, compid, _size, kind) in enumerate(frames):
+            if self._target is None or (sysid, compid) != self._target:
+                continue
+            if self._hb_last_us is not None and self.phase != "link_lost":
+                self._hb_last_us = now_us
+            if kind == _K_ODOMETRY:
+                self._on_odometry(V[j], int(T[j]), now_us)
+            elif kind == _K_ESC:
+                if V[j, _V_ESC_INDEX] == 0.0:
+                    r = self._rotor
+                    n = min(len(r), 4)
+                    r[:n] = V[j, :n]
+                    self._rotor_t = int(T[j])
+            elif kind == _K_EXT_STATE:
+                self._on_landed_state(int(V[j, 0]))
+
+    def _warm_up(self) -> None:
+        """Compile (or load numba's cache of) the lean step's kernels now, not at the first ODOMETRY."""
+        V = np.zeros((1, _V_COLS))
+        V[0, 3] = 1.0
+        _scan_datagram(b"", 0, np.zeros(1, dtype=np.int8), np.zeros(1, dtype=np.uint8), np.zeros(1, dtype=np.int16),
+                       self._rx_F, self._rx_V, self._rx_T, self._f4, self._u4)
+        qn, R, v, q = np.zeros(4), np.zeros((3, 3)), np.zeros(3), np.zeros(4)
+        _odometry_rotation(V[0], 1.0, qn, R, v, np.zeros(3))
+        _odometry_measure(V[0], qn, v, np.zeros(3), np.zeros(MEAS_SIZE + 4), q)
+        _thrusts(np.zeros(4), 0.0, np.zeros(4), np.zeros(4))
+        _actuator_setpoint(np.zeros(4), np.zeros((4, 4)), np.zeros(4))
+        _any(np.zeros(4, dtype=bool))
+        tx = np.zeros(64, dtype=np.uint8)
+        for rates in (False, True):
+            _pack_setpoint(tx, rates, 0, 0.0, 0.0, 0.0, 0.0, 0, 1, 191, 1, 1, self._f4, self._u4)
+        if self._ref_pack is not None:
+            self._ref_sample(self._ref_pack, 0.0, np.zeros(REF_SIZE))
 
     # ------------------------------------------------------------------ commands
     def _send_command(self, command: int, params: tuple[float, ...], confirmation: int = 0,
@@ -472,7 +948,7 @@ class OffboardCompanion:
         if self._hb_last_us is not None and self.phase != "link_lost":
             self._hb_last_us = now_us  # the link lives on any of the autopilot's messages, not heartbeats alone
         if mid == m.MAVLINK_MSG_ID_ODOMETRY:
-            self._on_odometry(msg, now_us)
+            self._on_odometry(self._odometry_values(msg), int(msg.time_usec), now_us)
         elif mid == m.MAVLINK_MSG_ID_COMMAND_ACK:
             self._on_ack(msg, now_us)
         elif mid == MAVLINK_MSG_ID_ESC_STATUS:
@@ -482,9 +958,7 @@ class OffboardCompanion:
                     self._rotor[k] = units.rpm_to_rad_s(float(msg.rpm[k]))
                 self._rotor_t = int(msg.time_usec)
         elif mid == m.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
-            self._landed_state = int(msg.landed_state)
-            if self.phase == "landing" and self._landed_state == m.MAV_LANDED_STATE_ON_GROUND:
-                self._ground_seen = True  # reported on the ground since the landing began
+            self._on_landed_state(int(msg.landed_state))
         elif mid == m.MAVLINK_MSG_ID_SYS_STATUS:
             pre = m.MAV_SYS_STATUS_PREARM_CHECK
             self._prearm_known = bool(msg.onboard_control_sensors_present & pre)
@@ -509,6 +983,24 @@ class OffboardCompanion:
             text = text.rstrip("\x00")
             self.autopilot_text.append(text)
             self._report(now_us, f"autopilot says: {text}")
+
+    def _on_landed_state(self, state: int) -> None:
+        self._landed_state = state
+        if self.phase == "landing" and state == m.MAV_LANDED_STATE_ON_GROUND:
+            self._ground_seen = True  # reported on the ground since the landing began
+
+    def _odometry_values(self, msg: Any) -> np.ndarray:
+        """A decoded ODOMETRY's fields in _scan_datagram's columns (V)."""
+        o = self._odo_in
+        vals = (msg.x, msg.y, msg.z, *msg.q, msg.vx, msg.vy, msg.vz, msg.rollspeed, msg.pitchspeed, msg.yawspeed)
+        finite = True
+        for v in vals:
+            if not _isfinite(v):
+                finite = False
+        o[:13] = vals
+        o[_V_CHILD] = msg.child_frame_id
+        o[_V_FINITE] = 1.0 if finite else 0.0
+        return o
 
     def _on_heartbeat(self, msg: Any, now_us: int) -> None:
         if msg.autopilot == m.MAV_AUTOPILOT_INVALID or msg.type in (m.MAV_TYPE_GCS, m.MAV_TYPE_ONBOARD_CONTROLLER):
@@ -627,10 +1119,10 @@ class OffboardCompanion:
             return "autopilot pre-arm checks failing"
         return None
 
-    def _on_odometry(self, msg: Any, now_us: int) -> None:
+    def _on_odometry(self, odo: np.ndarray, t: int, now_us: int) -> None:
+        """One ODOMETRY (``odo``: its fields in _scan_datagram's columns, ``t`` its time_usec)."""
         st = self.statistics
         st.odometry_in += 1
-        t = int(msg.time_usec)
         if st.odometry_first_us < 0:
             st.odometry_first_us = t
         elif st.odometry_last_us >= 0 and t > st.odometry_last_us:
@@ -640,7 +1132,7 @@ class OffboardCompanion:
             self._report(now_us, "autopilot clock jumped back: restarted")
             self._on_restart(now_us)
         self._last_odom_t = t
-        ok = self._fill_measurement(msg)
+        ok = self._fill_measurement(odo, t)
         if self._hb_vehicle_t is None or t - self._hb_vehicle_t >= self.config.heartbeat_vehicle_interval_us:
             # PX4 times out an onboard controller after 1.5 s of its own clock, which in lockstep runs at
             # several times the host's: a heartbeat on the host clock alone comes too seldom
@@ -662,17 +1154,17 @@ class OffboardCompanion:
         if self.phase == "reengage_wait":
             if ok:  # live setpoints, never neutral zero thrust, for the moment OFFBOARD is back
                 t_ref = (t - self._t0_us) * 1e-6
-                self.reference.sample(t_ref, self._ref)
+                self._sample_reference(t_ref)
                 self._step_controller(t, t_ref)
             return
         if self.phase == "flying":
             if ok:
-                self._control(msg, t, now_us)
+                self._control(t, now_us)
             else:
                 self._send_setpoint(t, self._last_setpoint)  # keep the echo; hold the last command
             return
         if self.phase == "landing":
-            self._landing_step(msg, t, now_us)
+            self._landing_step(t, now_us)
             return
         # every other phase answers with a neutral setpoint: the lockstep echo, and PX4's stream rule
         self._send_neutral(t)
@@ -776,46 +1268,61 @@ class OffboardCompanion:
         self._command(now_us, m.MAV_CMD_DO_SET_MODE, (base, float(_PX4_MAIN_OFFBOARD), 0.0), done)
 
     # ------------------------------------------------------------------ control
-    def _fill_measurement(self, msg: Any) -> bool:
-        """ODOMETRY (pose local NED, twist in child frame) -> internal-frame measurement; False if unusable."""
-        for v in (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz, msg.rollspeed, msg.pitchspeed, msg.yawspeed, *msg.q):
-            if not _isfinite(v):
-                return False
-        q_ned = np.asarray(msg.q, dtype=float)
-        n = float(np.linalg.norm(q_ned))
+    def _fill_measurement(self, odo: np.ndarray, t: int) -> bool:
+        """ODOMETRY (pose local NED, twist in child frame; ``odo`` in _scan_datagram's columns) ->
+        internal-frame measurement (in self._M, which self._meas views); False if unusable."""
+        if odo[_V_FINITE] == 0.0:
+            return False
+        qv = odo[3:7]
+        n = math.sqrt(qv.dot(qv))  # np.linalg.norm(q): the same dot (BLAS) and square root
         if not (0.5 < n < 1.5):
             return False
-        q_ned /= n
-        v = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
-        if msg.child_frame_id == m.MAV_FRAME_BODY_FRD:
-            v = quat_to_rotation(q_ned) @ v  # twist in body FRD (PX4 v1.13) -> NED
-        mm = self._meas
-        # NED -> ENU and FRD -> FLU are exact permutations and sign changes: done on floats, element by element
-        pos, o = mm.position_m, self._origin
-        pos[0] = msg.y + o[0]
-        pos[1] = msg.x + o[1]
-        pos[2] = -msg.z + o[2]
-        vel = mm.velocity_m_s
-        vel[0], vel[1], vel[2] = v[1], v[0], -v[2]
-        q = units.q_enu_flu_from_q_ned_frd(q_ned)
-        self._q[:] = q
-        mm.euler_rad[:] = quat_to_euler(q)
-        w = mm.body_rates_rad_s
-        w[0], w[1], w[2] = msg.rollspeed, -msg.pitchspeed, -msg.yawspeed
-        t = int(msg.time_usec)
+        qn, v = self._qn, self._v
+        _odometry_rotation(odo, n, qn, self._Rq, v, self._vr)  # q / |q|, quat_to_rotation(q), the twist
+        if odo[_V_CHILD] == m.MAV_FRAME_BODY_FRD:
+            v = np.matmul(self._Rq, v, out=self._vr)  # twist in body FRD (PX4 v1.13) -> NED: R @ v, as numpy does it
+        # NED -> ENU and FRD -> FLU: exact permutations and sign changes; the attitude's Euler angles
+        _odometry_measure(odo, qn, v, self._origin, self._M, self._q)
+        mm, M = self._meas, self._M
         fresh = (self._rotor_t is not None and abs(t - self._rotor_t) <= self.config.rotor_speed_max_age_s * 1e6)
-        mm.rotor_speed_rad_s = self._rotor.copy() if (fresh and self.config.use_rotor_speeds) else None
-        if hasattr(mm, "landed"):
-            mm.landed = self._landed_state == m.MAV_LANDED_STATE_ON_GROUND  # the autopilot's land detector
+        if fresh and self.config.use_rotor_speeds:
+            rot = mm.rotor_speed_rad_s = self._rotor.copy()
+            M[M_HAS_ROTOR] = 1.0  # as controllers.outer_loop_kernel.fill_meas
+            M[M_ROTOR:M_ROTOR + len(rot)] = rot
+        else:
+            mm.rotor_speed_rad_s = None
+            M[M_HAS_ROTOR] = 0.0
+        landed = mm.landed = self._landed_state == m.MAV_LANDED_STATE_ON_GROUND  # the autopilot's land detector
+        M[M_LANDED] = 1.0 if landed else 0.0
         return True
 
     def _send_neutral(self, t: int) -> None:
         self._send_setpoint(t, (0.0, 0.0, 0.0, 0.0))
 
     def _send_setpoint(self, t: int, sp: tuple[float, ...]) -> None:
-        self._flush_commands()
+        if self._cmd_queue:
+            self._flush_commands()
         ts, tc = self._target if self._target is not None else (1, 1)
-        if self.config.interface == "actuators":
+        rates = self.config.interface != "actuators"
+        conn = self.conn
+        if self._lean and conn.signing is None and 0 <= t < 1 << 63:
+            # framed by a kernel: send_fields' bytes (tests/test_offboard_lean.py), its accounting below
+            mav = conn.mav
+            size = _pack_setpoint(self._tx, rates, t, float(sp[0]), float(sp[1]), float(sp[2]), float(sp[3]),
+                                  mav.seq, mav.srcSystem, mav.srcComponent, ts, tc, self._f4, self._u4)
+            if size > 0:
+                self._out.append(self._tx[:size].tobytes())
+                mav.seq = (mav.seq + 1) & 0xFF
+                cs = conn.statistics
+                cs.frames_out += 1
+                cs.bytes_out += size
+                name = _SET_ATTITUDE_TARGET.msgname if rates else _SET_ACTUATOR_CONTROL_TARGET.msgname
+                mo = cs.messages_out
+                mo[name] = mo.get(name, 0) + 1
+                self._last_setpoint = tuple(sp)
+                self.statistics.setpoints_sent += 1
+                return
+        if not rates:
             # wire order: time_usec, controls[8], group_mlx, target_system, target_component
             self._out.append(self.conn.send_fields(
                 _SET_ACTUATOR_CONTROL_TARGET, t, float(sp[0]), float(sp[1]), float(sp[2]), float(sp[3]),
@@ -829,7 +1336,7 @@ class OffboardCompanion:
         self._last_setpoint = tuple(sp)
         self.statistics.setpoints_sent += 1
 
-    def _control(self, msg: Any, t: int, now_us: int) -> None:
+    def _control(self, t: int, now_us: int) -> None:
         if self._t0_us is None:
             self._t0_us = t
         t_ref_s = (t - self._t0_us) * 1e-6
@@ -837,17 +1344,39 @@ class OffboardCompanion:
             # the log's last row, as an in-process log ends: the state at t = duration and the command the
             # controller would give there, not sent (the autopilot lands from this step; our own landing
             # flies the controller on, so there the row keeps the previous command)
-            self.reference.sample(t_ref_s, self._ref)
+            self._sample_reference(t_ref_s)
             cmd = self._last_cmd
             if self.config.land == "autopilot" or cmd is None:
-                cmd = self.controller.step(self._meas, self._ref, t_ref_s)
+                cmd = self._controller_step(t_ref_s)
             if self.on_step is not None:
                 self.on_step(StepRecord(t_ref_s, t, self._meas, self._ref, cmd, self._last_setpoint))
             self._begin_landing(t, now_us)
-            self._landing_step(msg, t, now_us)
+            self._landing_step(t, now_us)
             return
-        self.reference.sample(t_ref_s, self._ref)
+        self._sample_reference(t_ref_s)
         self._step_controller(t, t_ref_s)
+
+    def _sample_reference(self, t_ref_s: float) -> None:
+        """``reference.sample(t_ref_s, self._ref)``, on the reference kernel when there is one."""
+        if self._ref_pack is None or self._ref.position_m is not self._ref_views[0]:
+            self.reference.sample(t_ref_s, self._ref)
+            return
+        R = self._R
+        self._ref_sample(self._ref_pack, t_ref_s, R)  # the arrays of self._ref are views into R
+        ref = self._ref
+        ref.yaw_rad, ref.yaw_rate_rad_s, ref.yaw_acceleration_rad_s2 = R[R_YAW:R_YAW_ACC + 1].tolist()
+
+    def _controller_step(self, t_ref_s: float) -> ActuatorCommand:
+        """``controller.step(self._meas, self._ref, t_ref_s)``; a compiled one steps on the arrays it reads
+        (self._M, self._R: already the measurement, and the reference once its scalars are in)."""
+        if not self._filled_step:
+            return self.controller.step(self._meas, self._ref, t_ref_s)
+        ref, R, views = self._ref, self._R, self._ref_views
+        if not (ref.position_m is views[0] and ref.velocity_m_s is views[1] and ref.acceleration_m_s2 is views[2]
+                and ref.jerk_m_s3 is views[3]):
+            return self.controller.step(self._meas, self._ref, t_ref_s)  # someone replaced an array: copy it in
+        R[R_YAW], R[R_YAW_RATE], R[R_YAW_ACC] = ref.yaw_rad, ref.yaw_rate_rad_s, ref.yaw_acceleration_rad_s2
+        return self.controller.step_filled(t_ref_s)
 
     def _step_controller(self, t: int, t_ref_s: float, log: bool = True) -> None:
         """One controller step at vehicle time t (or, between control ticks, the last setpoint again)."""
@@ -857,22 +1386,41 @@ class OffboardCompanion:
             return
         self._last_control_t = t
         st = self.statistics
-        cmd = self.controller.step(self._meas, self._ref, t_ref_s)
+        cmd = self._controller_step(t_ref_s)
         self._last_cmd = cmd
         st.control_steps += 1
-        if bool(np.any(cmd.saturated)):
+        sat = cmd.saturated
+        if (_any(sat) if self._lean and isinstance(sat, np.ndarray) and sat.dtype == np.bool_
+                else bool(np.any(sat))):
             st.saturated_steps += 1
         if self.config.interface == "actuators":
-            u = np.asarray(cmd.u, dtype=float)[:4]
-            if not self._mixer.reproducible(u):
-                st.unreproducible += 1
-            r, p, y, thr = self._mixer.unmix(u)
-            sp = (_clip(r, -1.0, 1.0), _clip(p, -1.0, 1.0), _clip(y, -1.0, 1.0), _clip(thr, 0.0, 1.0))
+            u = cmd.u
+            if (self._mix_tab is not None and isinstance(u, np.ndarray) and u.shape == (4,)
+                    and u.dtype == np.float64):
+                # Px4Mixer.reproducible and unmix: the thrust model, the inverse's product (numpy, as
+                # unmix does it), the checks and the clip on floats
+                mx, x = self._mixer, self._unmixed
+                _thrusts(u, float(mx.thrust_model_factor), self._rel, x)
+                np.matmul(mx._inverse, self._rel, out=x)
+                if not _actuator_setpoint(x, self._mix_tab, self._sp):
+                    st.unreproducible += 1
+                sp = tuple(self._sp.tolist())
+            else:
+                u = np.asarray(u, dtype=float)[:4]
+                if not self._mixer.reproducible(u):
+                    st.unreproducible += 1
+                r, p, y, thr = self._mixer.unmix(u)
+                sp = (_clip(r, -1.0, 1.0), _clip(p, -1.0, 1.0), _clip(y, -1.0, 1.0), _clip(thr, 0.0, 1.0))
         else:
             sp = self._rates_setpoint(cmd)
         self._send_setpoint(t, sp)
         if log and self.on_step is not None:
-            self.on_step(StepRecord(t_ref_s, t, self._meas, self._ref, cmd, sp))
+            on_step = self.on_step
+            if (type(on_step) is _StepLog and on_step.controller is self.controller and self._filled_step
+                    and 0 <= t < 1 << 63 and len(sp) == 4):
+                on_step.write_arrays(t_ref_s, t, self._M, self._R, cmd, sp)
+            else:
+                on_step(StepRecord(t_ref_s, t, self._meas, self._ref, cmd, sp))
 
     def _rates_setpoint(self, cmd: ActuatorCommand) -> tuple[float, float, float, float]:
         """Body rates (FRD) from PX4's attitude P law on the outer loop's tilt references, and the collective."""
@@ -919,7 +1467,7 @@ class OffboardCompanion:
         else:
             self._land_self = True
 
-    def _landing_step(self, msg: Any, t: int, now_us: int) -> None:
+    def _landing_step(self, t: int, now_us: int) -> None:
         # done on news from after the landing began: on the ground, and disarmed
         if self._ground_seen and self._disarm_seen:
             if self.phase != "done":
@@ -949,7 +1497,7 @@ class OffboardCompanion:
         # is still flown from here: a lost NAV_LAND must not leave zero-thrust setpoints in OFFBOARD.
         if not (self._land_accepted or self.autopilot_mode[0] != _PX4_MAIN_OFFBOARD or not self._ap_armed):
             t_ref = (t - self._t0_us) * 1e-6 if self._t0_us is not None else 0.0
-            self.reference.sample(t_ref, self._ref)
+            self._sample_reference(t_ref)
             self._step_controller(t, t_ref, log=False)  # the log spans the reference, 0 .. duration
             return
         if self._ground_seen:
@@ -989,15 +1537,12 @@ def serve_offboard(core: OffboardCompanion, listen: tuple[str, int], *, stop: Ca
     gate_sent = -1
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(listen)
-    sock.setblocking(False)
-    sel = selectors.DefaultSelector()
-    sel.register(sock, selectors.EVENT_READ)
+    rx = _Receiver(sock)
     peer: tuple[str, int] | None = None
     shown = 0
     t_end = None if timeout_s is None else time.monotonic() + timeout_s
-
-    def now_us() -> int:
-        return time.monotonic_ns() // 1000
+    monotonic_ns = time.monotonic_ns
+    recv, send = rx.recv, rx.send
 
     try:
         while not stop() and not core.done:
@@ -1005,67 +1550,111 @@ def serve_offboard(core: OffboardCompanion, listen: tuple[str, int], *, stop: Ca
                 say("timeout")
                 break
             timer = core.get_timer()
-            n = now_us()
-            wait = 0.05 if timer is None else min(0.05, max(0.0, (timer - n) * 1e-6))
-            if sel.select(wait):
-                while True:
-                    try:
-                        data, addr = sock.recvfrom(65536)
-                    except (BlockingIOError, InterruptedError):
-                        break
-                    except OSError:
-                        break
-                    if peer is not None and addr != peer:
-                        core.statistics.foreign_datagrams += 1  # not our autopilot: neither read nor answered
-                        continue
+            n = monotonic_ns() // 1000
+            # one datagram, waiting at most until the next timer (50 ms at most: stop() is looked at)
+            got = recv(_MAX_WAIT_US if timer is None else min(_MAX_WAIT_US, timer - n))
+            if got is not None:
+                data, addr = got
+                if peer is not None and addr != peer:
+                    core.statistics.foreign_datagrams += 1  # not our autopilot: neither read nor answered
+                else:
                     had_target = core.target is not None
-                    core.receive_data(data, now_us())
+                    core.receive_data(data, monotonic_ns() // 1000)
                     if peer is None and core.target is not None and not had_target:
                         peer = addr  # the address the autopilot's first heartbeat came from, from now on
-                    if peer is None:
-                        continue  # nothing is answered before an autopilot is found
                     out = core.data_to_send()
-                    if out and peer is not None:
-                        try:
-                            sock.sendto(out, peer)
-                        except OSError:
-                            pass
-                    answered = core.last_odometry_us
-                    if gate_sock is not None and answered is not None and answered != gate_sent:
-                        gate_sent = answered
-                        try:
-                            gate_sock.sendto(int(answered).to_bytes(8, "little", signed=True), gate)
-                        except OSError:
-                            pass
-            n = now_us()
-            timer = core.get_timer()
-            if timer is not None and n >= timer:
-                core.handle_timer(n)
-            out = core.data_to_send()
-            if out and peer is not None:
-                try:
-                    sock.sendto(out, peer)
-                except OSError:
-                    pass
-            while shown < len(core.reports):
-                say(core.reports[shown][1])
-                shown += 1
+                    if peer is not None:  # nothing is answered before an autopilot is found
+                        if out:
+                            send(out, peer)
+                        answered = core.last_odometry_us
+                        if gate_sock is not None and answered is not None and answered != gate_sent:
+                            gate_sent = answered
+                            try:
+                                gate_sock.sendto(int(answered).to_bytes(8, "little", signed=True), gate)
+                            except OSError:
+                                pass
+            # the timers, once the one known before the datagram is due (what the datagram changed is later)
+            if timer is not None and monotonic_ns() // 1000 >= timer:
+                n = monotonic_ns() // 1000
+                timer = core.get_timer()
+                if timer is not None and n >= timer:
+                    core.handle_timer(n)
+                out = core.data_to_send()
+                if out and peer is not None:
+                    send(out, peer)
+            if shown < len(core.reports):
+                while shown < len(core.reports):
+                    say(core.reports[shown][1])
+                    shown += 1
         # a last flush (e.g. a disarm command)
         out = core.data_to_send()
         if out and peer is not None:
-            try:
-                sock.sendto(out, peer)
-            except OSError:
-                pass
+            send(out, peer)
         while shown < len(core.reports):
             say(core.reports[shown][1])
             shown += 1
     finally:
-        sel.close()
         sock.close()
         if gate_sock is not None:
             gate_sock.close()
     return core.phase
+
+
+_MAX_WAIT_US = 50_000
+_DONTWAIT = getattr(socket, "MSG_DONTWAIT", 0)
+_TIMEVAL = struct.Struct("@ll")  # struct timeval (Linux, BSD)
+_RCVTIMEO_US = 10_000  # the blocking receive's bound; the kernel rounds it up to its ticks (up to ~20 ms seen)
+_LONG_WAIT_US = 40_000  # waits at least this long block in recvfrom alone: it returns before the wait is over
+
+
+class _Receiver:
+    """One datagram per call, waiting at most ``wait_us``: in one system call when the wait is long (the
+    steady state: the next timer is a second away and datagrams come every control period), a blocking
+    ``recvfrom`` whose SO_RCVTIMEO (coarse: the kernel's ticks) returns well before the wait is over;
+    with a timer near, ``poll`` for the wait (ms, rounded up, as the selector did) and a non-blocking
+    ``recvfrom``. Elsewhere the socket's own timeout. Sends never block (a full buffer drops the datagram,
+    as before)."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        self.sock = sock
+        self._poll = select.poll() if hasattr(select, "poll") else None
+        self._blocking = False
+        if _DONTWAIT and hasattr(socket, "SO_RCVTIMEO") and self._poll is not None:
+            try:
+                sock.setblocking(True)
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, _TIMEVAL.pack(0, _RCVTIMEO_US))
+                self._blocking = True
+            except (OSError, struct.error):
+                pass
+        if self._blocking:
+            self._poll.register(sock, select.POLLIN)
+        else:
+            sock.setblocking(False)
+
+    def recv(self, wait_us: int) -> tuple[bytes, Any] | None:
+        sock = self.sock
+        try:
+            if self._blocking:
+                if wait_us >= _LONG_WAIT_US:
+                    return sock.recvfrom(65536)
+                if wait_us > 0 and not self._poll.poll((wait_us + 999) // 1000):
+                    return None
+                return sock.recvfrom(65536, _DONTWAIT)
+            sock.settimeout(max(0.0, wait_us * 1e-6))
+            return sock.recvfrom(65536)
+        except (BlockingIOError, InterruptedError, TimeoutError):
+            return None
+        except OSError:
+            return None
+
+    def send(self, data: bytes, peer: tuple[str, int]) -> None:
+        try:
+            if self._blocking:
+                self.sock.sendto(data, _DONTWAIT, peer)
+            else:
+                self.sock.sendto(data, peer)
+        except OSError:
+            pass
 
 
 # ----------------------------------------------------------------------------- CLI
@@ -1097,27 +1686,41 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="write the run's result, counters and MAVLink link statistics as JSON")
 
 
-def _open_log(path: str, controller: Any = None) -> tuple[Callable[[StepRecord], None], Callable[[], None]]:
+class _StepLog:
     """The companion's step log: what it measured, asked and sent, and the controller's telemetry
     (estimator states, tilt references, model accelerations) at that step, for the run's figures.
 
     A binary log (``bridge.logging.LogWriter``: float64 rows, exact; ``time_usec`` is exact in float64
-    up to 2**53 us), appended in blocks of 64 rows so that the run's parent sees it grow (progress)."""
-    from bridge.logging import LogWriter
+    up to 2**53 us), appended in blocks of 64 rows so that the run's parent sees it grow (progress).
+    Called with a StepRecord (``on_step``); the companion's lean step fills the same row from its flat
+    arrays instead (``write_arrays``)."""
 
-    cols = ["t_s", "time_usec", "x_m", "y_m", "z_m", "x_ref_m", "y_ref_m", "z_ref_m", "vx_m_s", "vy_m_s", "vz_m_s",
-            "phi_rad", "theta_rad", "psi_rad", "p_rad_s", "q_rad_s", "r_rad_s", "U1_N", "U2_N", "U3_N", "U4_N_m",
-            "u_1", "u_2", "u_3", "u_4", "sp_0", "sp_1", "sp_2", "sp_3", "saturated",
-            "vx_ref_m_s", "vy_ref_m_s", "vz_ref_m_s", "psi_ref_rad"]
-    tel_names = tuple(controller.telemetry_names()) if hasattr(controller, "telemetry_names") else ()
-    tel_keep = [i for i, n in enumerate(tel_names) if n not in cols]
-    n_fixed = len(cols)
-    writer = LogWriter(path, cols + [tel_names[i] for i in tel_keep], buffer_rows=64)
-    row = np.zeros(len(writer.columns))
-    tel_idx = np.asarray(tel_keep, dtype=np.intp)
+    COLUMNS = ("t_s", "time_usec", "x_m", "y_m", "z_m", "x_ref_m", "y_ref_m", "z_ref_m", "vx_m_s", "vy_m_s",
+               "vz_m_s", "phi_rad", "theta_rad", "psi_rad", "p_rad_s", "q_rad_s", "r_rad_s", "U1_N", "U2_N", "U3_N",
+               "U4_N_m", "u_1", "u_2", "u_3", "u_4", "sp_0", "sp_1", "sp_2", "sp_3", "saturated",
+               "vx_ref_m_s", "vy_ref_m_s", "vz_ref_m_s", "psi_ref_rad")
 
-    def write(r: StepRecord) -> None:
-        mm, ref, c = r.measurement, r.reference, r.command
+    def __init__(self, path: str, controller: Any = None) -> None:
+        from bridge.logging import LogWriter
+
+        cols = list(self.COLUMNS)
+        tel_names = tuple(controller.telemetry_names()) if hasattr(controller, "telemetry_names") else ()
+        self.tel_keep = [i for i, n in enumerate(tel_names) if n not in cols]
+        self.n_fixed = len(cols)
+        self.controller = controller
+        self.writer = LogWriter(path, cols + [tel_names[i] for i in self.tel_keep], buffer_rows=64)
+        self.row = np.zeros(len(self.writer.columns))
+        self.tel_idx = np.asarray(self.tel_keep, dtype=np.intp)
+        self._sp = np.zeros(4)
+        self.close = self.writer.close
+        if JIT_ENABLED:  # compile (or load numba's cache of) the row's kernel now, not at the first step
+            z4 = np.zeros(4)
+            _log_row(np.zeros(len(self.row)), 0.0, 0, np.zeros(MEAS_SIZE + 4), np.zeros(REF_SIZE), z4, z4, z4,
+                     np.zeros(4, dtype=bool), np.zeros(max(len(tel_names), 1)), self.tel_idx[:0], self.n_fixed)
+
+    def __call__(self, r: StepRecord) -> None:
+        row, c = self.row, r.command
+        mm, ref = r.measurement, r.reference
         row[0] = r.t_s
         row[1] = r.time_usec
         row[2:5] = mm.position_m
@@ -1133,11 +1736,25 @@ def _open_log(path: str, controller: Any = None) -> tuple[Callable[[StepRecord],
         row[29] = 1.0 if np.any(c.saturated) else 0.0
         row[30:33] = ref.velocity_m_s
         row[33] = ref.yaw_rad
-        if tel_keep:
-            row[n_fixed:] = np.asarray(controller.telemetry())[tel_idx]
-        writer.write_row(row)
+        if self.tel_keep:
+            row[self.n_fixed:] = np.asarray(self.controller.telemetry())[self.tel_idx]
+        self.writer.write_row(row)
 
-    return write, writer.close
+    def write_arrays(self, t_s: float, time_usec: int, M: np.ndarray, R: np.ndarray, cmd: ActuatorCommand,
+                     setpoint: tuple[float, ...]) -> None:
+        """The row ``__call__`` writes for this step, from the measurement and reference arrays (MEAS, REF) of
+        a compiled controller (controllers.compiled: float64 u, U and telemetry, bool saturated), by a kernel."""
+        sp = self._sp
+        sp[0], sp[1], sp[2], sp[3] = setpoint
+        _log_row(self.row, t_s, time_usec, M, R, cmd.U, cmd.u[:4], sp, cmd.saturated, self.controller.telemetry(),
+                 self.tel_idx, self.n_fixed)
+        self.writer.write_row(self.row)
+
+
+def _open_log(path: str, controller: Any = None) -> tuple[Callable[[StepRecord], None], Callable[[], None]]:
+    """The companion's step log (_StepLog) and its close."""
+    log = _StepLog(path, controller)
+    return log, log.close
 
 
 def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = None) -> int:
