@@ -10,7 +10,8 @@ HIL_SENSOR, HIL_GPS and the streams it is given (HIL_STATE_QUATERNION,
 RAW_RPM, ESC_STATUS of a quad, ODOMETRY) as MAVLink 2 into one buffer: the
 same bytes as hil.py's Python path, field for field and rounding for rounding
 (tests/test_lean_step.py flies both). Unsigned links only; HEARTBEAT, ESC_INFO,
-BATTERY_STATUS (1 Hz at most) and signed links stay in Python.
+BATTERY_STATUS (1 Hz at most) and signed links stay in Python. The wire itself
+(fields, framing, CRC) is bridge.mavlink.wire_kernel's.
 
 Conversions are bridge.mavlink.units' own (``saturate_int`` compiled; numba's
 ``round`` of a float is Python's, ties to even), with CPython's ``math.hypot``
@@ -28,6 +29,7 @@ from sim.jit import JIT_ENABLED, kernel, refresh_cache_on_change
 from .core import MAVLink_esc_status_message, mavlink2
 
 from . import units
+from .wire_kernel import HEADER_LEN, crc_ok, get_f32, get_uint, put_f32, put_frame, put_uint
 
 if JIT_ENABLED:
     from controllers.px4_pid_kernel import _hypot
@@ -36,7 +38,8 @@ if JIT_ENABLED:
     from sim.sensors_kernel import O_N_GPS, O_N_IMU, _wrap_deg
 
     refresh_cache_on_change(__file__, ("controllers/px4_pid_kernel.py", "sim/plant_kernel.py", "sim/motor.py",
-                                       "sim/sensors_kernel.py", "sim/sensors.py", "bridge/mavlink/units.py"))
+                                       "sim/sensors_kernel.py", "sim/sensors.py", "bridge/mavlink/units.py",
+                                       "bridge/mavlink/wire_kernel.py"))
     # units.saturate_int itself, compiled (numba's round of a float is Python's: ties to even)
     _sat = kernel(units.saturate_int)
 
@@ -116,89 +119,21 @@ def _cog_cdeg(vn, ve):
     return 0 if cd >= 36000 else cd
 
 
-# ----------------------------------------------------------------------------- little-endian fields
-@kernel
-def _put_uint(b, i, v, nbytes):
-    for k in range(nbytes):
-        b[i + k] = (v >> (8 * k)) & 0xFF
-    return i + nbytes
-
-
-@kernel
-def _put_f32(b, i, x, f4, u4):
-    f4[0] = x  # round to nearest float32, as struct.pack("<f")
-    return _put_uint(b, i, np.int64(u4[0]), 4)
-
-
-@kernel
-def _crc_accumulate(b, start, end, crc):
-    """CRC-16/MCRF4XX (MAVLink's X.25) of b[start:end]."""
-    for k in range(start, end):
-        tmp = (b[k] ^ (crc & 0xFF)) & 0xFF
-        tmp = (tmp ^ (tmp << 4)) & 0xFF
-        crc = ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
-    return crc
-
-
-@kernel
-def _frame(tx, pos, pay, plen, msgid, crc_extra, seq, H):
-    """One MAVLink 2 frame of pay[:plen] at tx[pos] (trailing zeros dropped, one byte kept); new pos."""
-    n = plen
-    while n > 1 and pay[n - 1] == 0:
-        n -= 1
-    tx[pos] = 0xFD
-    tx[pos + 1] = n
-    tx[pos + 2] = 0
-    tx[pos + 3] = 0
-    tx[pos + 4] = seq & 0xFF
-    tx[pos + 5] = int(H[H_SYSID])
-    tx[pos + 6] = int(H[H_COMPID])
-    tx[pos + 7] = msgid & 0xFF
-    tx[pos + 8] = (msgid >> 8) & 0xFF
-    tx[pos + 9] = (msgid >> 16) & 0xFF
-    for k in range(n):
-        tx[pos + 10 + k] = pay[k]
-    end = pos + 10 + n
-    crc = _crc_accumulate(tx, pos + 1, end, 0xFFFF)
-    tmp = (crc_extra ^ (crc & 0xFF)) & 0xFF
-    tmp = (tmp ^ (tmp << 4)) & 0xFF
-    crc = ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
-    tx[end] = crc & 0xFF
-    tx[end + 1] = crc >> 8
-    return end + 2
-
-
-@kernel
-def _get_uint(b, i, nbytes):
-    v = np.uint64(0)
-    for k in range(nbytes):
-        v |= np.uint64(b[i + k]) << np.uint64(8 * k)
-    return v
-
-
 # ----------------------------------------------------------------------------- the actuators in
 @kernel
-def decode_actuators(frame, pay, f4, u4, controls, head):
+def decode_actuators(frame, f4, u4, controls, head):
     """One unsigned MAVLink 2 HIL_ACTUATOR_CONTROLS frame (the caller checked its header and length):
     False when its CRC is wrong; else True with controls[16] (float32 -> float64) and head = time_usec,
     flags, mode (uint64), as the parser decodes them (trailing zeros restored)."""
-    plen = frame[1]
-    end = 10 + plen
-    crc = _crc_accumulate(frame, 1, end, 0xFFFF)
-    tmp = (_X_ACT ^ (crc & 0xFF)) & 0xFF
-    tmp = (tmp ^ (tmp << 4)) & 0xFF
-    crc = ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
-    if crc != (frame[end] | (frame[end + 1] << 8)):
+    if not crc_ok(frame, 0, _X_ACT):
         return False
-    for k in range(LEN_ACTUATORS):
-        pay[k] = frame[10 + k] if k < plen else 0
+    plen = frame[1]
     # wire order: time_usec Q, flags Q, controls 16f, mode B
-    head[0] = _get_uint(pay, 0, 8)
-    head[1] = _get_uint(pay, 8, 8)
-    head[2] = np.uint64(pay[80])
+    head[0] = get_uint(frame, HEADER_LEN, plen, 0, 8)
+    head[1] = get_uint(frame, HEADER_LEN, plen, 8, 8)
+    head[2] = get_uint(frame, HEADER_LEN, plen, 80, 1)
     for k in range(16):
-        u4[0] = np.uint32(_get_uint(pay, 16 + 4 * k, 4))
-        controls[k] = f4[0]
+        controls[k] = get_f32(frame, HEADER_LEN, plen, 16 + 4 * k, f4, u4)
     return True
 
 
@@ -240,44 +175,45 @@ def encode_step(tx, t_us, epoch_us, seq, plan, n_plan, SST, sout, acc, X, M, H, 
     (KIND_*) into ``tx`` from sequence number ``seq``; returns the bytes written. SST[S_GPS_SENT] and
     SST[S_FRAMES] say what was sent."""
     bits = absorb(SST, sout, acc)
+    sysid, compid = int(H[H_SYSID]), int(H[H_COMPID])
     gps_new = (bits & 65536) != 0
     bits &= 0xFFFF
     pos = 0
     frames = 0
     # HIL_SENSOR: time_usec, acc, gyro, mag, abs_pressure, diff_pressure, pressure_alt, temperature, fields, id
-    i = _put_uint(pay, 0, t_us, 8)
+    i = put_uint(pay, 0, t_us, 8)
     for j in range(9):
-        i = _put_f32(pay, i, SST[S_ACC + j], f4, u4)
-    i = _put_f32(pay, i, SST[S_PRESS_HPA], f4, u4)
-    i = _put_f32(pay, i, 0.0, f4, u4)
-    i = _put_f32(pay, i, SST[S_PALT], f4, u4)
-    i = _put_f32(pay, i, SST[S_TEMP], f4, u4)
-    i = _put_uint(pay, i, bits, 4)
+        i = put_f32(pay, i, SST[S_ACC + j], f4, u4)
+    i = put_f32(pay, i, SST[S_PRESS_HPA], f4, u4)
+    i = put_f32(pay, i, 0.0, f4, u4)
+    i = put_f32(pay, i, SST[S_PALT], f4, u4)
+    i = put_f32(pay, i, SST[S_TEMP], f4, u4)
+    i = put_uint(pay, i, bits, 4)
     pay[i] = int(H[H_SENSOR_ID])
-    pos = _frame(tx, pos, pay, _LEN_SENSOR, _ID_SENSOR, _X_SENSOR, seq + frames, H)
+    pos = put_frame(tx, pos, pay, _LEN_SENSOR, _ID_SENSOR, _X_SENSOR, seq + frames, sysid, compid)
     frames += 1
     SST[S_GPS_SENT] = 0.0
     if gps_new:
         # HIL_GPS (hil._emit_gps): time_usec, lat, lon, alt, eph, epv, vel, vn, ve, vd, cog, fix, sats, id, yaw
         vn, ve, vd = sout[24], sout[23], -sout[25]
         ground = _hypot(vn, ve)
-        i = _put_uint(pay, 0, epoch_us + t_us, 8)
-        i = _put_uint(pay, i, _sat(sout[20] * 1e7, _I32, 0), 4)
-        i = _put_uint(pay, i, _sat(sout[21] * 1e7, _I32, 0), 4)
-        i = _put_uint(pay, i, _sat(sout[22] * 1000.0, _I32, 0), 4)
-        i = _put_uint(pay, i, _sat(sout[26] * 100.0, _U16, 65535), 2)
-        i = _put_uint(pay, i, _sat(sout[27] * 100.0, _U16, 65535), 2)
-        i = _put_uint(pay, i, _sat(ground * 100.0, _U16, 0), 2)
-        i = _put_uint(pay, i, _sat(vn * 100.0, _I16, 0), 2)
-        i = _put_uint(pay, i, _sat(ve * 100.0, _I16, 0), 2)
-        i = _put_uint(pay, i, _sat(vd * 100.0, _I16, 0), 2)
-        i = _put_uint(pay, i, _cog_cdeg(vn, ve), 2)
+        i = put_uint(pay, 0, epoch_us + t_us, 8)
+        i = put_uint(pay, i, _sat(sout[20] * 1e7, _I32, 0), 4)
+        i = put_uint(pay, i, _sat(sout[21] * 1e7, _I32, 0), 4)
+        i = put_uint(pay, i, _sat(sout[22] * 1000.0, _I32, 0), 4)
+        i = put_uint(pay, i, _sat(sout[26] * 100.0, _U16, 65535), 2)
+        i = put_uint(pay, i, _sat(sout[27] * 100.0, _U16, 65535), 2)
+        i = put_uint(pay, i, _sat(ground * 100.0, _U16, 0), 2)
+        i = put_uint(pay, i, _sat(vn * 100.0, _I16, 0), 2)
+        i = put_uint(pay, i, _sat(ve * 100.0, _I16, 0), 2)
+        i = put_uint(pay, i, _sat(vd * 100.0, _I16, 0), 2)
+        i = put_uint(pay, i, _cog_cdeg(vn, ve), 2)
         pay[i] = int(sout[28]) & 0xFF
         pay[i + 1] = _sat(float(int(sout[29])), _U8, 0)
         pay[i + 2] = 0
         pay[i + 3] = 0
         pay[i + 4] = 0
-        pos = _frame(tx, pos, pay, _LEN_GPS, _ID_GPS, _X_GPS, seq + frames, H)
+        pos = put_frame(tx, pos, pay, _LEN_GPS, _ID_GPS, _X_GPS, seq + frames, sysid, compid)
         frames += 1
         SST[S_GPS_SENT] = 1.0
     x = X[PK.X_STATE:PK.X_STATE + 13]
@@ -299,44 +235,44 @@ def encode_step(tx, t_us, epoch_us, seq, plan, n_plan, SST, sout, acc, X, M, H, 
                 lat = lon = alt = 0.0
             sx, sy, sz = vx - X[PK.X_WIND], vy - X[PK.X_WIND + 1], vz - X[PK.X_WIND + 2]
             tas = _sat(math.sqrt(sx * sx + sy * sy + sz * sz) * 100.0, _U16, 0)
-            i = _put_uint(pay, 0, t_us, 8)
-            i = _put_f32(pay, i, nw, f4, u4)
-            i = _put_f32(pay, i, nx, f4, u4)
-            i = _put_f32(pay, i, ny, f4, u4)
-            i = _put_f32(pay, i, nz, f4, u4)
-            i = _put_f32(pay, i, x[10], f4, u4)
-            i = _put_f32(pay, i, -x[11], f4, u4)
-            i = _put_f32(pay, i, -x[12], f4, u4)
-            i = _put_uint(pay, i, _sat(lat * 1e7, _I32, 0), 4)
-            i = _put_uint(pay, i, _sat(lon * 1e7, _I32, 0), 4)
-            i = _put_uint(pay, i, _sat(alt * 1000.0, _I32, 0), 4)
-            i = _put_uint(pay, i, _sat(vy * 100.0, _I16, 0), 2)
-            i = _put_uint(pay, i, _sat(vx * 100.0, _I16, 0), 2)
-            i = _put_uint(pay, i, _sat(-vz * 100.0, _I16, 0), 2)
-            i = _put_uint(pay, i, tas, 2)
-            i = _put_uint(pay, i, tas, 2)
-            i = _put_uint(pay, i, _sat(ay / _G0 * 1000.0, _I16, 0), 2)
-            i = _put_uint(pay, i, _sat(ax / _G0 * 1000.0, _I16, 0), 2)
-            i = _put_uint(pay, i, _sat(-az / _G0 * 1000.0, _I16, 0), 2)
-            pos = _frame(tx, pos, pay, _LEN_HSQ, _ID_HSQ, _X_HSQ, seq + frames, H)
+            i = put_uint(pay, 0, t_us, 8)
+            i = put_f32(pay, i, nw, f4, u4)
+            i = put_f32(pay, i, nx, f4, u4)
+            i = put_f32(pay, i, ny, f4, u4)
+            i = put_f32(pay, i, nz, f4, u4)
+            i = put_f32(pay, i, x[10], f4, u4)
+            i = put_f32(pay, i, -x[11], f4, u4)
+            i = put_f32(pay, i, -x[12], f4, u4)
+            i = put_uint(pay, i, _sat(lat * 1e7, _I32, 0), 4)
+            i = put_uint(pay, i, _sat(lon * 1e7, _I32, 0), 4)
+            i = put_uint(pay, i, _sat(alt * 1000.0, _I32, 0), 4)
+            i = put_uint(pay, i, _sat(vy * 100.0, _I16, 0), 2)
+            i = put_uint(pay, i, _sat(vx * 100.0, _I16, 0), 2)
+            i = put_uint(pay, i, _sat(-vz * 100.0, _I16, 0), 2)
+            i = put_uint(pay, i, tas, 2)
+            i = put_uint(pay, i, tas, 2)
+            i = put_uint(pay, i, _sat(ay / _G0 * 1000.0, _I16, 0), 2)
+            i = put_uint(pay, i, _sat(ax / _G0 * 1000.0, _I16, 0), 2)
+            i = put_uint(pay, i, _sat(-az / _G0 * 1000.0, _I16, 0), 2)
+            pos = put_frame(tx, pos, pay, _LEN_HSQ, _ID_HSQ, _X_HSQ, seq + frames, sysid, compid)
             frames += 1
         elif kind == KIND_RAW_RPM:
             for k in range(int(H[H_N])):
-                i = _put_f32(pay, 0, abs(M[M_SPEED, k]) * 60.0 / _TWO_PI, f4, u4)
+                i = put_f32(pay, 0, abs(M[M_SPEED, k]) * 60.0 / _TWO_PI, f4, u4)
                 pay[i] = k
-                pos = _frame(tx, pos, pay, _LEN_RPM, _ID_RPM, _X_RPM, seq + frames, H)
+                pos = put_frame(tx, pos, pay, _LEN_RPM, _ID_RPM, _X_RPM, seq + frames, sysid, compid)
                 frames += 1
         elif kind == KIND_ESC_STATUS:
             # a quad's one ESC_STATUS: time_usec, rpm[4], voltage[4], current[4], index
-            i = _put_uint(pay, 0, t_us, 8)
+            i = put_uint(pay, 0, t_us, 8)
             for k in range(4):
-                i = _put_uint(pay, i, _sat(M[M_SPEED, k] * 60.0 / _TWO_PI, _I32, 0), 4)
+                i = put_uint(pay, i, _sat(M[M_SPEED, k] * 60.0 / _TWO_PI, _I32, 0), 4)
             for k in range(4):
-                i = _put_f32(pay, i, M[M_VOLTAGE, k], f4, u4)
+                i = put_f32(pay, i, M[M_VOLTAGE, k], f4, u4)
             for k in range(4):
-                i = _put_f32(pay, i, M[M_CURRENT, k], f4, u4)
+                i = put_f32(pay, i, M[M_CURRENT, k], f4, u4)
             pay[i] = 0
-            pos = _frame(tx, pos, pay, _LEN_ESC, _ID_ESC, _X_ESC, seq + frames, H)
+            pos = put_frame(tx, pos, pay, _LEN_ESC, _ID_ESC, _X_ESC, seq + frames, sysid, compid)
             frames += 1
         elif kind == KIND_ODOMETRY:
             # hil._odometry_frame: body FLU velocity R^T v (R: body FLU -> world ENU)
@@ -347,30 +283,30 @@ def encode_step(tx, t_us, epoch_us, seq, plan, n_plan, SST, sout, acc, X, M, H, 
             bx = r00 * vx + r10 * vy + r20 * vz
             by = r01 * vx + r11 * vy + r21 * vz
             bz = r02 * vx + r12 * vy + r22 * vz
-            i = _put_uint(pay, 0, t_us, 8)
-            i = _put_f32(pay, i, x[1], f4, u4)
-            i = _put_f32(pay, i, x[0], f4, u4)
-            i = _put_f32(pay, i, -x[2], f4, u4)
-            i = _put_f32(pay, i, nw, f4, u4)
-            i = _put_f32(pay, i, nx, f4, u4)
-            i = _put_f32(pay, i, ny, f4, u4)
-            i = _put_f32(pay, i, nz, f4, u4)
-            i = _put_f32(pay, i, bx, f4, u4)
-            i = _put_f32(pay, i, -by, f4, u4)
-            i = _put_f32(pay, i, -bz, f4, u4)
-            i = _put_f32(pay, i, x[10], f4, u4)
-            i = _put_f32(pay, i, -x[11], f4, u4)
-            i = _put_f32(pay, i, -x[12], f4, u4)
+            i = put_uint(pay, 0, t_us, 8)
+            i = put_f32(pay, i, x[1], f4, u4)
+            i = put_f32(pay, i, x[0], f4, u4)
+            i = put_f32(pay, i, -x[2], f4, u4)
+            i = put_f32(pay, i, nw, f4, u4)
+            i = put_f32(pay, i, nx, f4, u4)
+            i = put_f32(pay, i, ny, f4, u4)
+            i = put_f32(pay, i, nz, f4, u4)
+            i = put_f32(pay, i, bx, f4, u4)
+            i = put_f32(pay, i, -by, f4, u4)
+            i = put_f32(pay, i, -bz, f4, u4)
+            i = put_f32(pay, i, x[10], f4, u4)
+            i = put_f32(pay, i, -x[11], f4, u4)
+            i = put_f32(pay, i, -x[12], f4, u4)
             for c in range(2):  # pose and velocity covariance: unknown (NaN first, hil._NAN_COVARIANCE)
-                i = _put_f32(pay, i, np.nan, f4, u4)
+                i = put_f32(pay, i, np.nan, f4, u4)
                 for _ in range(20):
-                    i = _put_f32(pay, i, 0.0, f4, u4)
+                    i = put_f32(pay, i, 0.0, f4, u4)
             pay[i] = _FRAME_LOCAL_NED
             pay[i + 1] = _FRAME_BODY_FRD
             pay[i + 2] = 0
             pay[i + 3] = int(H[H_ESTIMATOR_TYPE])
             pay[i + 4] = 100
-            pos = _frame(tx, pos, pay, _LEN_ODOM, _ID_ODOM, _X_ODOM, seq + frames, H)
+            pos = put_frame(tx, pos, pay, _LEN_ODOM, _ID_ODOM, _X_ODOM, seq + frames, sysid, compid)
             frames += 1
     SST[S_FRAMES] = frames
     return pos
@@ -404,7 +340,6 @@ class LeanHilStep:
         self.kinds = {m: k for m, k in KIND_OF_MSG.items() if k != KIND_ESC_STATUS or n_motors == 4}
         self.plan = np.zeros(len(KIND_OF_MSG), dtype=np.int64)
         self._rpm_frames = n_motors
-        self.rx_pay = np.zeros(LEN_ACTUATORS, dtype=np.uint8)
         self.controls = np.zeros(16)
         self.head = np.zeros(3, dtype=np.uint64)
         self.absorb_only()  # compile (or load numba's cache) now, not in the first HIL step
@@ -417,8 +352,7 @@ class LeanHilStep:
         if (plen < 1 or plen > LEN_ACTUATORS or data[0] != 0xFD or data[1] != plen or data[2] != 0
                 or data[7] != ID_ACTUATORS or data[8] != 0 or data[9] != 0):
             return None
-        if not decode_actuators(np.frombuffer(data, dtype=np.uint8), self.rx_pay, self.f4, self.u4, self.controls,
-                                self.head):
+        if not decode_actuators(np.frombuffer(data, dtype=np.uint8), self.f4, self.u4, self.controls, self.head):
             return None
         self.conn.account_frame(len(data), data[4], data[5], data[6], "HIL_ACTUATOR_CONTROLS")
         h = self.head

@@ -135,6 +135,7 @@ from sim.params import VehicleParams
 
 from . import units
 from .core import MAVLINK_MSG_ID_ESC_STATUS, MAVLink_esc_status_message, MavlinkConnection, SigningConfig, mavlink2
+from .wire_kernel import HEADER_LEN, crc_ok, frame_in_place, get_f32, get_uint, put_f32, put_uint
 
 m = mavlink2
 
@@ -161,8 +162,9 @@ _isfinite = math.isfinite
 # malformed) goes whole to the parser (MavlinkConnection), as every datagram did before. The numpy BLAS
 # calls of the Python path (the quaternion's norm, the twist's rotation, the mixer's inverse) stay numpy
 # calls: their summation order is the library's.
-# numba freezes the layout constants this file takes from kernel_layout; a change there must recompile (sim.jit).
-refresh_cache_on_change(__file__, ("controllers/kernel_layout.py",))
+# numba freezes the layout constants this file takes from kernel_layout and compiles in the wire's kernels
+# (CRC, fields, framing: wire_kernel); a change in either must recompile (sim.jit).
+refresh_cache_on_change(__file__, ("controllers/kernel_layout.py", "bridge/mavlink/wire_kernel.py"))
 
 _K_FALLBACK, _K_IGNORE, _K_ODOMETRY, _K_ESC, _K_EXT_STATE = 0, 1, 2, 3, 4  # what _scan_datagram does per id
 _ID_ODOM, _X_ODOM = 331, 91
@@ -190,44 +192,6 @@ _V_CHILD, _V_FINITE, _V_ESC_INDEX = 13, 14, 4
 _V_COLS = 16
 
 
-def _crc_table() -> np.ndarray:
-    """CRC-16/MCRF4XX (X.25) of one byte from crc 0, per byte value: the table form of its bit steps."""
-    t = np.zeros(256, dtype=np.int64)
-    for v in range(256):
-        tmp = v
-        tmp = (tmp ^ (tmp << 4)) & 0xFF
-        t[v] = ((tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
-    return t
-
-
-_CRC_TABLE = _crc_table()  # a constant of the kernels (numba freezes global arrays)
-
-
-@kernel
-def _crc_x25(b, start, end, extra):
-    """MAVLink's CRC-16/MCRF4XX of b[start:end], then the CRC_EXTRA byte."""
-    crc = 0xFFFF
-    for k in range(start, end):
-        crc = (crc >> 8) ^ _CRC_TABLE[(b[k] ^ crc) & 0xFF]
-    return (crc >> 8) ^ _CRC_TABLE[(extra ^ crc) & 0xFF]
-
-
-@kernel
-def _pay_u(b, p, plen, off, nbytes):
-    """Unsigned little-endian field at payload offset ``off`` (MAVLink 2's truncated zeros restored)."""
-    v = np.uint64(0)
-    for k in range(nbytes):
-        if off + k < plen:
-            v |= np.uint64(b[p + off + k]) << np.uint64(8 * k)
-    return v
-
-
-@kernel
-def _pay_f32(b, p, plen, off, f4, u4):
-    u4[0] = np.uint32(_pay_u(b, p, plen, off, 4))
-    return np.float64(f4[0])
-
-
 @kernel
 def _scan_datagram(data, n, kinds, extras, maxlens, F, V, T, f4, u4):
     """Frame and decode one datagram that is nothing but unsigned MAVLink 2 frames of ids the companion
@@ -248,10 +212,10 @@ def _scan_datagram(data, n, kinds, extras, maxlens, F, V, T, f4, u4):
         kind = kinds[msgid]
         if kind == _K_FALLBACK or plen > maxlens[msgid]:
             return -1
-        end = i + 10 + plen
+        end = i + HEADER_LEN + plen
         if end + 2 > n:
             return -1
-        if _crc_x25(data, i + 1, end, extras[msgid]) != (data[end] | (data[end + 1] << 8)):
+        if not crc_ok(data, i, extras[msgid]):
             return -1
         F[k, 0] = msgid
         F[k, 1] = data[i + 4]
@@ -259,30 +223,30 @@ def _scan_datagram(data, n, kinds, extras, maxlens, F, V, T, f4, u4):
         F[k, 3] = data[i + 6]
         F[k, 4] = plen + 12
         F[k, 5] = kind
-        p = i + 10
+        p = i + HEADER_LEN
         if kind == _K_ODOMETRY:
             # wire order: time_usec Q, x, y, z, q[4], vx, vy, vz, rollspeed, pitchspeed, yawspeed (f), ...,
             # frame_id B (228), child_frame_id B (229)
-            T[k] = _pay_u(data, p, plen, 0, 8)
+            T[k] = get_uint(data, p, plen, 0, 8)
             finite = 1.0
             for c in range(13):
-                x = _pay_f32(data, p, plen, 8 + 4 * c, f4, u4)
+                x = get_f32(data, p, plen, 8 + 4 * c, f4, u4)
                 V[k, c] = x
                 if not math.isfinite(x):
                     finite = 0.0
-            V[k, _V_CHILD] = np.float64(_pay_u(data, p, plen, 229, 1))
+            V[k, _V_CHILD] = np.float64(get_uint(data, p, plen, 229, 1))
             V[k, _V_FINITE] = finite
         elif kind == _K_ESC:
             # wire order: time_usec Q, rpm 4i, voltage 4f, current 4f, index B (56)
-            T[k] = _pay_u(data, p, plen, 0, 8)
+            T[k] = get_uint(data, p, plen, 0, 8)
             for c in range(4):
-                r = np.int64(_pay_u(data, p, plen, 8 + 4 * c, 4))
+                r = np.int64(get_uint(data, p, plen, 8 + 4 * c, 4))
                 if r >= 2147483648:
                     r -= 4294967296
                 V[k, c] = np.float64(r) * 2.0 * math.pi / 60.0  # units.rpm_to_rad_s
-            V[k, _V_ESC_INDEX] = np.float64(_pay_u(data, p, plen, 56, 1))
+            V[k, _V_ESC_INDEX] = np.float64(get_uint(data, p, plen, 56, 1))
         elif kind == _K_EXT_STATE:
-            V[k, 0] = np.float64(_pay_u(data, p, plen, 1, 1))  # vtol_state B, landed_state B
+            V[k, 0] = np.float64(get_uint(data, p, plen, 1, 1))  # vtol_state B, landed_state B
         k += 1
         i = end + 2
     return k
@@ -382,14 +346,6 @@ def _actuator_setpoint(x, tab, sp):
 
 
 @kernel
-def _put_f32(b, i, x, f4, u4):
-    f4[0] = x  # round to nearest float32, as struct.pack("<f")
-    v = u4[0]
-    for k in range(4):
-        b[i + k] = (v >> (8 * k)) & 0xFF
-
-
-@kernel
 def _pack_setpoint(tx, rates, t, s0, s1, s2, s3, seq, sysid, compid, ts, tc, f4, u4):
     """SET_ACTUATOR_CONTROL_TARGET (or, ``rates``, SET_ATTITUDE_TARGET) as MavlinkConnection.send_fields
     frames it on an unsigned link, into tx; the frame's length, or -1 (a value float32 cannot hold: the
@@ -397,56 +353,36 @@ def _pack_setpoint(tx, rates, t, s0, s1, s2, s3, seq, sysid, compid, ts, tc, f4,
     for x in (s0, s1, s2, s3):
         if math.isfinite(x) and not math.isfinite(np.float64(np.float32(x))):
             return -1
-    pay = tx[10:]
+    pay = tx[HEADER_LEN:]  # packed in place
     if rates:
         # time_boot_ms I, q[4], body rates (3), thrust (f), target_system, target_component, type_mask (B)
         plen, msgid, extra = _LEN_SATT, _ID_SATT, _X_SATT
-        tm = (t // 1000) & 0xFFFFFFFF
-        for k in range(4):
-            pay[k] = (tm >> (8 * k)) & 0xFF
-        _put_f32(pay, 4, 1.0, f4, u4)
-        _put_f32(pay, 8, 0.0, f4, u4)
-        _put_f32(pay, 12, 0.0, f4, u4)
-        _put_f32(pay, 16, 0.0, f4, u4)
-        _put_f32(pay, 20, s0, f4, u4)
-        _put_f32(pay, 24, s1, f4, u4)
-        _put_f32(pay, 28, s2, f4, u4)
-        _put_f32(pay, 32, s3, f4, u4)
+        put_uint(pay, 0, (t // 1000) & 0xFFFFFFFF, 4)
+        put_f32(pay, 4, 1.0, f4, u4)
+        put_f32(pay, 8, 0.0, f4, u4)
+        put_f32(pay, 12, 0.0, f4, u4)
+        put_f32(pay, 16, 0.0, f4, u4)
+        put_f32(pay, 20, s0, f4, u4)
+        put_f32(pay, 24, s1, f4, u4)
+        put_f32(pay, 28, s2, f4, u4)
+        put_f32(pay, 32, s3, f4, u4)
         pay[36] = ts
         pay[37] = tc
         pay[38] = _ATTITUDE_IGNORE
     else:
         # time_usec Q, controls[8] (f), group_mlx, target_system, target_component (B)
         plen, msgid, extra = _LEN_SACT, _ID_SACT, _X_SACT
-        for k in range(8):
-            pay[k] = (t >> (8 * k)) & 0xFF
-        _put_f32(pay, 8, s0, f4, u4)
-        _put_f32(pay, 12, s1, f4, u4)
-        _put_f32(pay, 16, s2, f4, u4)
-        _put_f32(pay, 20, s3, f4, u4)
+        put_uint(pay, 0, t, 8)
+        put_f32(pay, 8, s0, f4, u4)
+        put_f32(pay, 12, s1, f4, u4)
+        put_f32(pay, 16, s2, f4, u4)
+        put_f32(pay, 20, s3, f4, u4)
         for k in range(24, 40):
             pay[k] = 0
         pay[40] = 0
         pay[41] = ts
         pay[42] = tc
-    n = plen
-    while n > 1 and pay[n - 1] == 0:  # MAVLink 2 drops trailing zeros (one byte kept)
-        n -= 1
-    tx[0] = 0xFD
-    tx[1] = n
-    tx[2] = 0
-    tx[3] = 0
-    tx[4] = seq
-    tx[5] = sysid
-    tx[6] = compid
-    tx[7] = msgid & 0xFF
-    tx[8] = (msgid >> 8) & 0xFF
-    tx[9] = (msgid >> 16) & 0xFF
-    end = 10 + n
-    crc = _crc_x25(tx, 1, end, extra)
-    tx[end] = crc & 0xFF
-    tx[end + 1] = crc >> 8
-    return end + 2
+    return frame_in_place(tx, 0, plen, msgid, extra, seq, sysid, compid)
 
 
 @kernel
