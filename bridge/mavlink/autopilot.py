@@ -36,6 +36,18 @@ estimate -> commander (offboard stream checks, failsafe, land detector,
 auto-disarm) -> telemetry due at t -> motor outputs -> one
 HIL_ACTUATOR_CONTROLS carrying T (lockstep flag set).
 
+The step is lean (one HIL step every millisecond in ``--mode mock``): the
+step's messages and the companion's actuator setpoint come from the parser as
+payload tuples (``core.set_lean``; what the mock never reads is counted and
+dropped undecoded), the estimator works on floats, the parameters the
+commander reads every step are derived once per change (``_CommanderLimits``),
+the per-step and 30-100 Hz streams are packed straight into their wire layout
+(``_FAST_STREAMS``), and the offboard actuator path's PX4 mixer runs compiled
+(``_px4_mix4``, loaded by ``warm_up_compiled_baseline``). Every one of them
+computes the floats and bytes of the formulation it replaces (numpy's matrix
+products are kept where they round their own way); tests/test_autopilot_lean.py
+and tests/test_lean_endpoints.py compare them.
+
 Lockstep through the companion. A companion that echoes the ``time_usec``
 of the ODOMETRY it used in its SET_ACTUATOR_CONTROL_TARGET.time_usec (or
 ``time_boot_ms`` of SET_ATTITUDE_TARGET) is detected as a lockstep companion.
@@ -141,19 +153,21 @@ Where the mock differs from PX4:
 from __future__ import annotations
 
 import math
-from collections import deque
+import struct
+from collections import deque, namedtuple
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
 
 from controllers.types import FlatReference, FrameMeasurement
-from sim.frames import quat_to_euler, quat_to_rotation, wrap_angle
+from sim.frames import quat_to_euler, wrap_angle
 from sim.params import VehicleParams
 
 from . import units
-from .core import MAVLINK_MSG_ID_ESC_STATUS, MAVLink_esc_status_message, MavlinkConnection, SigningConfig, mavlink2
-from .estimator import EstimatorConfig, StateEstimate, make_estimator
+from .core import (MAVLINK_MSG_ID_ESC_STATUS, MAVLink_esc_status_message, MavlinkConnection, MavlinkLocalError,
+                   SigningConfig, mavlink2)
+from .estimator import EstimatorConfig, StateEstimate, estimate_finite, make_estimator
 from .params import ParamError, ParamStore, param_id_str
 
 m = mavlink2
@@ -224,15 +238,66 @@ MSG_IDS: dict[str, int] = {
 }
 _NAME_OF = {v: k for k, v in MSG_IDS.items()}
 _ID_ODOMETRY = m.MAVLINK_MSG_ID_ODOMETRY
+_ID_HIL_SENSOR = m.MAVLINK_MSG_ID_HIL_SENSOR
+_ID_HIL_STATE_QUATERNION = m.MAVLINK_MSG_ID_HIL_STATE_QUATERNION
+_ID_SET_ACTUATOR_CONTROL_TARGET = m.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET
+# Decoding only what is read (core.set_lean). From the simulator, each step's messages as payload tuples,
+# the slow ones (GPS, battery, commands) as messages, the rest counted and dropped; from a companion, its
+# per-step setpoint as a tuple, what _on_api_message handles as messages, the rest counted and dropped.
+_HIL_LEAN = (_ID_HIL_SENSOR, _ID_HIL_STATE_QUATERNION, MAVLINK_MSG_ID_ESC_STATUS, _ID_ODOMETRY)
+_HIL_READ = frozenset(_HIL_LEAN + (m.MAVLINK_MSG_ID_HIL_GPS, m.MAVLINK_MSG_ID_BATTERY_STATUS,
+                                   m.MAVLINK_MSG_ID_COMMAND_LONG))
+_API_LEAN = (_ID_SET_ACTUATOR_CONTROL_TARGET,)
+_API_READ = frozenset(_API_LEAN + (
+    m.MAVLINK_MSG_ID_HEARTBEAT, m.MAVLINK_MSG_ID_COMMAND_LONG, m.MAVLINK_MSG_ID_COMMAND_INT,
+    m.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET, m.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED,
+    m.MAVLINK_MSG_ID_PARAM_REQUEST_LIST, m.MAVLINK_MSG_ID_PARAM_REQUEST_READ, m.MAVLINK_MSG_ID_PARAM_SET,
+    m.MAVLINK_MSG_ID_SET_MODE, m.MAVLINK_MSG_ID_TIMESYNC))
+
+
+def _payload_fields(msg: Any) -> tuple:
+    """A pymavlink message's fields as core.set_lean hands them out: wire order, arrays spread."""
+    out: list = []
+    for name in msg.ordered_fieldnames:
+        v = getattr(msg, name)
+        if isinstance(v, (list, tuple)):
+            out += v
+        else:
+            out.append(v)
+    return tuple(out)
+
+
+def _hil_skip_ids() -> tuple[int, ...]:
+    return tuple(mid for mid in m.mavlink_map if mid not in _HIL_READ)
+
+
+def _api_skip_ids() -> tuple[int, ...]:
+    return tuple(mid for mid in m.mavlink_map if mid not in _API_READ)
+
+
+# HIL_SENSOR's payload with its field names, for an estimator that reads it (on_sensor) and HIGHRES_IMU
+_HilSensorView = namedtuple("_HilSensorView", m.MAVLink_hil_sensor_message.ordered_fieldnames)  # type: ignore[misc]
 # what the per-step messages are packed with (send_fields)
 _ODOMETRY = m.MAVLink_odometry_message
 _EXTENDED_SYS_STATE = m.MAVLink_extended_sys_state_message
 _HIL_ACTUATOR_CONTROLS = m.MAVLink_hil_actuator_controls_message
 _FRAME_LOCAL_NED, _FRAME_BODY_FRD = m.MAV_FRAME_LOCAL_NED, m.MAV_FRAME_BODY_FRD
+_S_HALF = math.sqrt(0.5)  # units._swap_quat's s
+# ODOMETRY's wire layout (<Qfff4fffffff21f21fBBBBb) in two parts: what changes every step, the rest
+_ODOMETRY_HEAD = struct.Struct("<Q13f")
+_ODOMETRY_TAIL = struct.Struct("<21f21fBBBBb")
+assert _ODOMETRY_HEAD.size + _ODOMETRY_TAIL.size == _ODOMETRY.unpacker.size
 _NAN21 = (float("nan"),) + (0.0,) * 20  # covariance unknown (MAVLink: NaN in the first element)
-_ZERO12 = (0.0,) * 12  # HIL_ACTUATOR_CONTROLS.controls[4:16]
 _MODE_DISARMED = m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
 _MODE_ARMED = m.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | m.MAV_MODE_FLAG_SAFETY_ARMED
+# HIL_ACTUATOR_CONTROLS (<QQ16fB): time_usec, flags, controls[0:4]; then controls[4:16] = 0 and mode
+_ID_HIL_ACTUATOR_CONTROLS = _HIL_ACTUATOR_CONTROLS.id
+_HIL_AC_HEAD = struct.Struct("<QQ4f")
+_HIL_AC_TAIL = {mode: bytes(48) + bytes((mode,)) for mode in (_MODE_DISARMED, _MODE_ARMED)}
+assert _HIL_AC_HEAD.size + 49 == _HIL_ACTUATOR_CONTROLS.unpacker.size
+_ID_EXTENDED_SYS_STATE = _EXTENDED_SYS_STATE.id
+_EXT_STATE_PAYLOAD = {code: _EXTENDED_SYS_STATE.unpacker.pack(m.MAV_VTOL_STATE_UNDEFINED, code)
+                      for code in range(5)}  # MAV_LANDED_STATE 0..4
 _DEFAULT_STEP_US = 4000  # PX4 SITL's 250 Hz, until the simulator's own step is known
 
 # PX4 v1.13's "onboard" (companion, 14540) and "normal" (GCS, 14550) stream sets, approximately.
@@ -408,6 +473,25 @@ class AutopilotStatistics:
         return {k: getattr(self, k) for k in self.__slots__}  # type: ignore[attr-defined]
 
 
+class _CommanderLimits:
+    """The parameter-derived limits the commander and the land detector use every step, recomputed on
+    every parameter change (the expressions they replace, so the same floats)."""
+
+    __slots__ = ("of_loss_us", "fail_act_us", "max_climb", "xy_vel_max", "low_throttle", "trig_us")
+
+    def __init__(self, params: ParamStore) -> None:
+        self.refresh(params)
+
+    def refresh(self, p: ParamStore) -> None:
+        self.of_loss_us = int(p.get("COM_OF_LOSS_T") * 1e6)
+        self.fail_act_us = int(p.get("COM_FAIL_ACT_T") * 1e6)
+        self.max_climb = min(0.5 * 0.9 * max(p.get("MPC_LAND_SPEED"), 0.1), p.get("LNDMC_Z_VEL_MAX"))
+        self.xy_vel_max = p.get("LNDMC_XY_VEL_MAX")
+        t_min, t_hover = p.get("MPC_THR_MIN"), p.get("MPC_THR_HOVER")
+        self.low_throttle = t_min + 0.3 * (t_hover - t_min)
+        self.trig_us = int(p.get("LNDMC_TRIG_TIME") * 1e6)
+
+
 @dataclass(slots=True)
 class _Stream:
     interval_us: int  # 0 = off
@@ -422,13 +506,23 @@ class _ApiLink:
                  signing: SigningConfig | None = None) -> None:
         self.index, self.profile = index, profile
         self.conn = MavlinkConnection(system_id, component_id, signing=signing)
+        # the companion's per-step setpoint as a payload tuple; what the mock never reads, counted only
+        self.conn.set_lean(decode=_API_LEAN, skip=_api_skip_ids())
         self.out: list[bytes] = []
         self.default_us: dict[int, int] = {MSG_IDS[n]: _interval_us(hz) for n, hz in _PROFILES[profile]}
         self.streams: dict[int, _Stream] = {mid: _Stream(iv) for mid, iv in self.default_us.items()}
+        self.plan: list[tuple[_Stream, int, Any]] = []  # (stream, id, fast packer or None): the live streams
+        self.replan()
         self.peers: dict[tuple[int, int], int] = {}  # (sys, comp) -> host time of last heartbeat
         self.lockstep_peer = False
         self.recent_odometry: deque[int] = deque(maxlen=64)  # time_usec of ODOMETRY sent here
         self.param_queue: deque[int] = deque()
+
+    def replan(self) -> None:
+        """The streams _emit_streams looks at (interval set, or a one-off), in ``streams`` order: rebuilt
+        whenever a stream is added or its interval changes (_set_interval)."""
+        self.plan = [(st, mid, _FAST_STREAMS.get(mid)) for mid, st in self.streams.items()
+                     if st.interval_us or st.once]
 
     def send(self, msg: Any) -> None:
         self.out.append(self.conn.send(msg))
@@ -476,13 +570,25 @@ class MockAutopilot:
         self.params = ParamStore(overrides=overrides)
         self.statistics = AutopilotStatistics()
         self.hil = MavlinkConnection(cfg.system_id, cfg.component_id)
+        # the step's messages as payload tuples (core.set_lean); what the mock never reads, counted only
+        self.hil.set_lean(decode=_HIL_LEAN, skip=_hil_skip_ids())
         self._hil_out: list[bytes] = []
         self.links = [_ApiLink(i, p, cfg.system_id, cfg.component_id,
                                None if signing is None else replace(signing, link_id=i))
                       for i, p in enumerate(cfg.links)]
         self._trusted_ids = frozenset(cfg.trusted_system_ids)
         self.estimator = make_estimator(cfg.estimator, self.rng, self.nominal.airframe.gravity_m_s2)
+        self._groundtruth = cfg.estimator.kind == "groundtruth"
+        self._est_reads_sensor = self.estimator.reads_sensor
+        R = np.empty((3, 3))  # _odometry_values' rotation, filled in place; numpy's product on its transpose
+        self._R9, self._RT, self._v3 = R.reshape(9), R.T, np.empty(3)
+        # ODOMETRY's payload after its pose and twist: covariances unknown, frames, reset counter, estimator
+        # type, quality (constant for this configuration: packed once)
+        self._odometry_tail = _ODOMETRY_TAIL.pack(*_NAN21, *_NAN21, _FRAME_LOCAL_NED, _FRAME_BODY_FRD, 0,
+                                                  self._odometry_estimator_type(), 100)
         self.flight = _FlightControl(self.nominal, cfg.airframe, self.params, cfg.esc_mode)
+        self._limits = _CommanderLimits(self.params)
+        self.params.on_change(lambda _name, _value: self._limits.refresh(self.params))
         self._boot_host_us = now_us
         self._host_us = now_us  # the newest host time passed in
         self._next_heartbeat_us = now_us
@@ -738,8 +844,14 @@ class MockAutopilot:
         if not self._hil_connected:
             self._hil_connected = True  # a UDP simulator has no connect event
         self.hil.receive_data(data)
-        for msg in self.hil.events():
-            self._on_hil_message(msg, now_us)
+        ev = self.hil._events  # (a restart inside a message's handling clears it: the rest is dropped)
+        on_fields = self._on_hil_fields
+        while ev:
+            msg = ev.popleft()
+            if type(msg) is tuple:
+                on_fields(msg[0], msg[1], now_us)
+            else:
+                self._on_hil_message(msg, now_us)
 
     def _reject(self, out_of_range: bool) -> None:
         st = self.statistics
@@ -748,12 +860,12 @@ class MockAutopilot:
         else:
             st.rejected_non_finite += 1
 
-    def _on_hil_message(self, msg: Any, now_us: int) -> None:
-        mid = msg.get_msgId()
-        if mid == m.MAVLINK_MSG_ID_HIL_SENSOR:
-            if msg.id != 0:
+    def _on_hil_fields(self, mid: int, f: tuple, now_us: int) -> None:
+        """The step's hot messages from the simulator, as payload tuples (wire order: see _HIL_LEAN)."""
+        if mid == _ID_HIL_SENSOR:
+            if f[15] != 0:
                 return  # only the primary IMU drives the cycle (PX4 v1.14+)
-            T = int(msg.time_usec)
+            T = f[0]
             if T > MAX_TIME_US:
                 self._reject(True)
                 return  # not a clock we can keep
@@ -773,49 +885,64 @@ class MockAutopilot:
             if self._wait_T is not None:
                 self._finish_step(now_us)
             self.statistics.hil_sensor_in += 1
-            self._learn_hil_step(T)
+            if self._hil_step_us is None:
+                self._learn_hil_step(T)
             self._last_hil_t = T
-            if _hil_sensor_ok(msg):
-                self._last_sensor = msg
-                self.estimator.on_sensor(msg)
+            if _isfinite(sum(f[1:14])):  # xacc .. temperature (float32: their sum cannot overflow)
+                self._last_sensor = f
+                if self._est_reads_sensor:
+                    self.estimator.on_sensor(_HilSensorView._make(f))
             else:
                 self._reject(False)  # the step still runs (lockstep), on the estimate it had
             self._pending_T = T
             self._pending_host_us = now_us
             if not self._truth_per_step or T < self._truth_due_T:
                 self._run_cycle(now_us)  # PX4 runs on the IMU sample; the rest of the step is used next step
-        elif mid == m.MAVLINK_MSG_ID_HIL_STATE_QUATERNION:
-            bad = _truth_fault(msg)
-            if bad is None:
-                self.estimator.on_truth(msg)
+        elif mid == _ID_HIL_STATE_QUATERNION:
+            # usable: rates and quaternion finite, the quaternion near unit, lat/lon in range
+            w, x, y, z = f[1], f[2], f[3], f[4]
+            if not _isfinite(f[5] + f[6] + f[7]) or not _isfinite(w + x + y + z):
+                self._reject(False)  # still the step's truth for the cycle's trigger: the estimate holds
+            elif not (0.25 < w * w + x * x + y * y + z * z < 2.25) or (
+                    abs(f[8]) > _MAX_DEGE7_LAT or abs(f[9]) > _MAX_DEGE7_LON):
+                self._reject(True)
             else:
-                self._reject(bad)  # still the step's truth for the cycle's trigger: the estimate holds
-            self._last_truth_t = int(msg.time_usec)
-            if self._last_truth_t == self._last_hil_t and self.config.estimator.kind == "groundtruth":
+                self.estimator.on_truth_fields(f)
+            self._last_truth_t = f[0]
+            if self._last_truth_t == self._last_hil_t and self._groundtruth:
                 self._truth_per_step = True  # (again, after a step without it)
                 self._maybe_run_truth_cycle(now_us)
+        elif mid == _ID_ODOMETRY:
+            # usable: x, y, z, vx, vy, vz and q finite, q near unit
+            w, x, y, z = f[4], f[5], f[6], f[7]
+            if not _isfinite(f[1] + f[2] + f[3] + f[8] + f[9] + f[10]) or not _isfinite(w + x + y + z):
+                self._reject(False)
+            elif not (0.25 < w * w + x * x + y * y + z * z < 2.25):
+                self._reject(True)
+            else:
+                self.estimator.on_odometry_fields(f)
+            self._last_odom_t = f[0]
+            if self._last_odom_t == self._last_hil_t and self._groundtruth:
+                self._odom_per_step = True  # from now on a step's truth includes its ODOMETRY
+                self._maybe_run_truth_cycle(now_us)
+        elif mid == MAVLINK_MSG_ID_ESC_STATUS:
+            if f[13] == 0:  # index: the first four ESCs
+                if _isfinite(sum(f[5:13])):  # voltage[4], current[4] (float32)
+                    self._esc = f
+                else:
+                    self._reject(False)
+
+    def _on_hil_message(self, msg: Any, now_us: int) -> None:
+        """The simulator's other messages (pymavlink objects)."""
+        mid = msg.get_msgId()
+        if mid in _HIL_LEAN:  # (a link without set_lean): the tuple's path
+            self._on_hil_fields(mid, _payload_fields(msg), now_us)
         elif mid == m.MAVLINK_MSG_ID_HIL_GPS:
             if abs(msg.lat) > _MAX_DEGE7_LAT or abs(msg.lon) > _MAX_DEGE7_LON:
                 self._reject(True)
                 return
             self._last_gps = msg
             self.estimator.on_gps(msg)
-        elif mid == m.MAVLINK_MSG_ID_ODOMETRY:
-            bad = _odometry_fault(msg)
-            if bad is None:
-                self.estimator.on_odometry(msg)
-            else:
-                self._reject(bad)
-            self._last_odom_t = int(msg.time_usec)
-            if self._last_odom_t == self._last_hil_t and self.config.estimator.kind == "groundtruth":
-                self._odom_per_step = True  # from now on a step's truth includes its ODOMETRY
-                self._maybe_run_truth_cycle(now_us)
-        elif mid == MAVLINK_MSG_ID_ESC_STATUS:
-            if msg.index == 0:
-                if _all_finite(msg.voltage) and _all_finite(msg.current):
-                    self._esc = msg
-                else:
-                    self._reject(False)
         elif mid == m.MAVLINK_MSG_ID_BATTERY_STATUS:
             v = [x for x in msg.voltages if x != _UINT16_MAX]
             if v:
@@ -847,8 +974,8 @@ class MockAutopilot:
         t = self.t_us
         self.statistics.cycles += 1
         self._last_cycle_host_us = now_us
-        self.estimate = self.estimator.update(t)
-        if not _estimate_finite(self.estimate):
+        self.estimate, finite = self.estimator.update_checked(t)
+        if not finite:
             self._estimator_fault(t)
         self._commander(t)
         self._step_T = T
@@ -904,17 +1031,26 @@ class MockAutopilot:
         u = self.flight.outputs(self, t) if self.armed else None
         if self.armed and not self.flight.healthy(u):
             u = self._controller_fault(t)
-        if u is None:
-            self._u[:] = 0.0
-        else:
-            self._u[:] = u
         uu = self._u
+        if u is None:
+            uu[:] = 0.0
+            u0 = u1 = u2 = u3 = 0.0
+        elif type(u) is tuple:  # four floats (_mix_actuator)
+            uu[:] = u
+            u0, u1, u2, u3 = u
+        else:
+            uu[:] = u
+            u0, u1, u2, u3 = uu.tolist()
         mode = _MODE_ARMED if self.armed else _MODE_DISARMED
         # packed straight into the wire layout (time_usec, flags, controls[16], mode): the bytes of
-        # send(MAVLink_hil_actuator_controls_message(T, controls, mode, flags)), tests/test_lean_endpoints.py
-        self._hil_out.append(self.hil.send_fields(
-            _HIL_ACTUATOR_CONTROLS, self._step_T, 1 if self.config.lockstep else 0,
-            float(uu[0]), float(uu[1]), float(uu[2]), float(uu[3]), *_ZERO12, mode))
+        # send(MAVLink_hil_actuator_controls_message(T, controls, mode, flags)), tests/test_lean_endpoints.py;
+        # controls[4:16] (zero) and mode are a constant tail
+        try:
+            head = _HIL_AC_HEAD.pack(self._step_T, 1 if self.config.lockstep else 0, u0, u1, u2, u3)
+        except struct.error as e:
+            raise MavlinkLocalError(f"cannot pack HIL_ACTUATOR_CONTROLS: {e}") from e
+        self._hil_out.append(self.hil.send_payload(_ID_HIL_ACTUATOR_CONTROLS, _HIL_ACTUATOR_CONTROLS.crc_extra,
+                                                   head + _HIL_AC_TAIL[mode], "HIL_ACTUATOR_CONTROLS"))
         self.statistics.actuator_out += 1
         # consumed charge over the vehicle time since the last step (A * s -> mAh), whatever the step
         if self._battery_t_us is not None and 0 < t - self._battery_t_us <= 100_000:
@@ -959,10 +1095,11 @@ class MockAutopilot:
     def _commander(self, t: int) -> None:
         est = self.estimate
         p = self.params
+        lim = self._limits
         if self._home_enu is None and est.valid:
             self._set_home()
         # offboard stream health
-        loss_us = int(p.get("COM_OF_LOSS_T") * 1e6)
+        loss_us = lim.of_loss_us
         sp_alive = self._sp_last_t is not None and t - self._sp_last_t <= loss_us
         if self._sp_last_t is not None and t - self._sp_last_t > 500_000:
             self._sp_stream_start = None  # below 2 Hz: the stream has to start over
@@ -973,7 +1110,7 @@ class MockAutopilot:
                 self._set_mode("HOLD", t)
         # failsafe progression: hold for COM_FAIL_ACT_T, then the action
         if self.failsafe and self._failsafe_phase == "hold" and self._failsafe_t is not None:
-            if t - self._failsafe_t >= int(p.get("COM_FAIL_ACT_T") * 1e6):
+            if t - self._failsafe_t >= lim.fail_act_us:
                 act = p.get_int("COM_OBL_ACT")
                 if act == 1:
                     self._failsafe_phase = "action"  # hold it is
@@ -990,12 +1127,12 @@ class MockAutopilot:
         # auto-disarm
         if self.armed and self.landed:
             if not self._took_off:
-                lim = p.get("COM_DISARM_PRFLT")
-                if lim > 0 and t - self._arm_t >= int(lim * 1e6):
+                after = p.get("COM_DISARM_PRFLT")
+                if after > 0 and t - self._arm_t >= int(after * 1e6):
                     self._disarm("auto preflight disarming")
             else:
-                lim = p.get("COM_DISARM_LAND")
-                if lim > 0 and t - self._landed_t >= int(lim * 1e6):
+                after = p.get("COM_DISARM_LAND")
+                if after > 0 and t - self._landed_t >= int(after * 1e6):
                     self._disarm("landing detected")
 
     def _land_detector(self, t: int) -> None:
@@ -1007,18 +1144,16 @@ class MockAutopilot:
         LNDMC_Z_VEL_MAX)) movement. Losing ground contact is "in air" at once;
         regaining it for LNDMC_TRIG_TIME is "landed". Disarmed is landed.
         """
-        est, p = self.estimate, self.params
         if not self.armed:
             self.landed = True
             self._landed_since = None
             return
-        vz = abs(float(est.velocity_m_s[2]))
-        vxy = math.hypot(float(est.velocity_m_s[0]), float(est.velocity_m_s[1]))
-        max_climb = min(0.5 * 0.9 * max(p.get("MPC_LAND_SPEED"), 0.1), p.get("LNDMC_Z_VEL_MAX"))
-        vertical = vz > max_climb
-        horizontal = vxy > p.get("LNDMC_XY_VEL_MAX")
-        t_min, t_hover = p.get("MPC_THR_MIN"), p.get("MPC_THR_HOVER")
-        low_throttle = float(self._u.mean()) <= t_min + 0.3 * (t_hover - t_min)
+        lim = self._limits
+        v0, v1, v2 = self.estimate.velocity_m_s.tolist()
+        vertical = abs(v2) > lim.max_climb
+        horizontal = math.hypot(v0, v1) > lim.xy_vel_max
+        u0, u1, u2, u3 = self._u.tolist()
+        low_throttle = (((u0 + u1) + u2) + u3) / 4 <= lim.low_throttle  # numpy's mean of 4, bit for bit
         hit_ground = self.mode == "LAND" and not vertical
         contact = (low_throttle or hit_ground) and not horizontal and not vertical
         if self.landed:
@@ -1031,7 +1166,7 @@ class MockAutopilot:
             return
         if self._landed_since is None:
             self._landed_since = t
-        if t - self._landed_since >= int(p.get("LNDMC_TRIG_TIME") * 1e6):
+        if t - self._landed_since >= lim.trig_us:
             self.landed = True
             self._landed_t = t
             self._landed_since = None
@@ -1076,7 +1211,7 @@ class MockAutopilot:
         """
         if self._sp_last_t is None or self._sp_stream_start is None:
             return False
-        if t - self._sp_last_t > int(self.params.get("COM_OF_LOSS_T") * 1e6):
+        if t - self._sp_last_t > self._limits.of_loss_us:
             return False
         return self._setpoint.kind != "none"
 
@@ -1156,9 +1291,15 @@ class MockAutopilot:
             ln.conn.statistics.garbage_bytes += len(data)
             return
         ln.conn.receive_datagram(data)  # one UDP datagram: whole frames only (a cut-off tail holds nothing back)
-        for msg in ln.conn.events():
-            self._on_api_message(ln, msg, now_us)
-        self._drain_params(ln)
+        ev = ln.conn._events
+        while ev:
+            msg = ev.popleft()
+            if type(msg) is tuple:  # (msgid, payload, system id, component id): SET_ACTUATOR_CONTROL_TARGET
+                self._on_actuator_fields(ln, msg[1], msg[2])
+            else:
+                self._on_api_message(ln, msg, now_us)
+        if ln.param_queue:
+            self._drain_params(ln)
 
     def _targets_us(self, msg: Any) -> bool:
         ts = getattr(msg, "target_system", 0)
@@ -1175,7 +1316,9 @@ class MockAutopilot:
 
     def _on_api_message(self, ln: _ApiLink, msg: Any, now_us: int) -> None:
         mid = msg.get_msgId()
-        if mid == m.MAVLINK_MSG_ID_HEARTBEAT:
+        if mid == _ID_SET_ACTUATOR_CONTROL_TARGET:  # (a link without set_lean): the tuple's path
+            self._on_actuator_fields(ln, _payload_fields(msg), msg.get_srcSystem())
+        elif mid == m.MAVLINK_MSG_ID_HEARTBEAT:
             ln.peers[(msg.get_srcSystem(), msg.get_srcComponent())] = now_us
         elif mid == m.MAVLINK_MSG_ID_COMMAND_LONG or mid == m.MAVLINK_MSG_ID_COMMAND_INT:
             if self._targets_us(msg):
@@ -1185,12 +1328,6 @@ class MockAutopilot:
                     self.statistics.untrusted_commands += 1
                     ln.send(m.MAVLink_command_ack_message(int(msg.command), _ACK_DENIED, 0, 0,
                                                           msg.get_srcSystem(), msg.get_srcComponent()))
-        elif mid == m.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET:
-            if self._targets_us(msg):
-                if self._trusted(msg):
-                    self._on_actuator_target(ln, msg, now_us)
-                else:
-                    self._untrusted_drop()
         elif mid == m.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET:
             if self._targets_us(msg):
                 if self._trusted(msg):
@@ -1249,7 +1386,7 @@ class MockAutopilot:
         if stamp_ms:
             matched = any(s // 1000 == stamp_us // 1000 for s in sent)
         else:
-            matched = stamp_us in sent
+            matched = (bool(sent) and sent[-1] == stamp_us) or stamp_us in sent  # the newest first
         if matched and self.config.companion_lockstep:
             ln.lockstep_peer = True
         if self._wait_T is not None and matched:
@@ -1264,21 +1401,29 @@ class MockAutopilot:
                 st.companion_wait_max_us = max(st.companion_wait_max_us, waited)
                 self._finish_step(self._host_us)
 
-    def _on_actuator_target(self, ln: _ApiLink, msg: Any, now_us: int) -> None:
-        if msg.group_mlx != 0:
+    def _on_actuator_fields(self, ln: _ApiLink, f: tuple, sysid: int) -> None:
+        """SET_ACTUATOR_CONTROL_TARGET's payload (time_usec, controls[8], group_mlx, target_system,
+        target_component) from system ``sysid``: as _on_api_message takes a setpoint (target, trust)."""
+        cfg = self.config
+        ts, tc = f[10], f[11]
+        if not ((ts == 0 or ts == cfg.system_id) and (tc == 0 or tc == cfg.component_id)):
+            return  # not for us (_targets_us)
+        if sysid == 0 or (self._trusted_ids and sysid not in self._trusted_ids):
+            self._untrusted_drop()  # (_trusted)
+            return
+        if f[9] != 0:
             return  # PX4's multicopter mixers take group 0 only
-        c = msg.controls
-        vals = (float(c[0]), float(c[1]), float(c[2]), float(c[3]))
-        if not _all_finite(vals):
+        c0, c1, c2, c3 = f[1], f[2], f[3], f[4]
+        if not _isfinite(c0 + c1 + c2 + c3):  # float32 controls: the sum is finite iff each is
             self._reject(False)  # PX4 ignores it: the previous setpoint holds, the stream may time out
             return
         sp = self._setpoint
         sp.kind = "actuator"
         # PX4 clamps: roll/pitch/yaw to [-1, 1], thrust to [0, 1] (multicopter)
-        sp.controls = (_clip(vals[0], -1.0, 1.0), _clip(vals[1], -1.0, 1.0), _clip(vals[2], -1.0, 1.0),
-                       _clip(vals[3], 0.0, 1.0))
-        sp.stamp_us = int(msg.time_usec)
-        self._note_setpoint(ln, int(msg.time_usec), stamp_ms=False)
+        sp.controls = (-1.0 if c0 < -1.0 else 1.0 if c0 > 1.0 else c0, -1.0 if c1 < -1.0 else 1.0 if c1 > 1.0 else c1,
+                       -1.0 if c2 < -1.0 else 1.0 if c2 > 1.0 else c2, 0.0 if c3 < 0.0 else 1.0 if c3 > 1.0 else c3)
+        sp.stamp_us = f[0]
+        self._note_setpoint(ln, f[0], stamp_ms=False)
 
     def _on_attitude_target(self, ln: _ApiLink, msg: Any, now_us: int) -> None:
         tm = int(msg.type_mask)
@@ -1455,6 +1600,7 @@ class MockAutopilot:
         if mid == _ID_ODOMETRY and s.interval_us > 0:
             s.interval_us = max(s.interval_us, self.config.api_odometry_min_interval_us)
         s.next_due_us = -1  # due at the next cycle, then every interval from there
+        ln.replan()
         return _ACK_ACCEPTED
 
     # ---- parameters
@@ -1501,16 +1647,14 @@ class MockAutopilot:
         """Send every stream due at vehicle time t; the links that got ODOMETRY from a lockstep peer."""
         waiting = []
         for ln in self.links:
-            for mid, s in ln.streams.items():
-                due = s.once or (s.interval_us and t >= s.next_due_us)
-                if not due:
+            for s, mid, fast in ln.plan:  # ln.streams with an interval (or a one-off), in its order
+                iv = s.interval_us
+                if iv and t >= s.next_due_us:  # due: the next one an interval on (or from now, if behind)
+                    nd = s.next_due_us + iv
+                    s.next_due_us = nd if nd > t else t + iv
+                elif not s.once:
                     continue
-                if s.interval_us and t >= s.next_due_us:
-                    s.next_due_us += s.interval_us
-                    if s.next_due_us <= t:
-                        s.next_due_us = t + s.interval_us
                 s.once = False
-                fast = _FAST_STREAMS.get(mid)
                 if fast is not None:
                     if not fast(self, ln, t):
                         continue
@@ -1614,28 +1758,39 @@ class MockAutopilot:
         e = quat_to_euler(q)
         return float(e[0]), float(e[1]), float(e[2])
 
-    def _msg_attitude(self, t: int) -> Any:
+    # The 30-100 Hz streams: their fields in wire order (arrays spread), packed by the _FAST_STREAMS packers
+    # (core.send_fields) or given to the message class by _msg_* (REQUEST_MESSAGE): the same bytes.
+    def _attitude_fields(self, t: int) -> tuple | None:
         r, p, y = self._euler_ned()
         w = units.flu_to_frd(self.estimate.body_rates_rad_s)
-        return m.MAVLink_attitude_message(self._time_boot_ms(), r, p, y, float(w[0]), float(w[1]), float(w[2]))
+        return (self._time_boot_ms(), r, p, y, float(w[0]), float(w[1]), float(w[2]))
 
-    def _msg_attitude_quaternion(self, t: int) -> Any:
+    def _msg_attitude(self, t: int) -> Any:
+        return m.MAVLink_attitude_message(*self._attitude_fields(t))  # type: ignore[misc]
+
+    def _attitude_quaternion_fields(self, t: int) -> tuple | None:
         q = units.q_ned_frd_from_q_enu_flu(self.estimate.quaternion)
         w = units.flu_to_frd(self.estimate.body_rates_rad_s)
-        return m.MAVLink_attitude_quaternion_message(self._time_boot_ms(), float(q[0]), float(q[1]), float(q[2]),
-                                                     float(q[3]), float(w[0]), float(w[1]), float(w[2]),
-                                                     [0.0, 0.0, 0.0, 0.0])
+        return (self._time_boot_ms(), float(q[0]), float(q[1]), float(q[2]), float(q[3]), float(w[0]),
+                float(w[1]), float(w[2]), 0.0, 0.0, 0.0, 0.0)
 
-    def _msg_local_position(self, t: int) -> Any:
+    def _msg_attitude_quaternion(self, t: int) -> Any:
+        f = self._attitude_quaternion_fields(t)
+        return m.MAVLink_attitude_quaternion_message(*f[:8], list(f[8:12]))  # type: ignore[index]
+
+    def _local_position_fields(self, t: int) -> tuple | None:
         est = self.estimate
         if not est.position_valid:
             return None
         p = units.enu_to_ned(est.position_m)
         v = units.enu_to_ned(est.velocity_m_s)
-        return m.MAVLink_local_position_ned_message(self._time_boot_ms(), float(p[0]), float(p[1]), float(p[2]),
-                                                    float(v[0]), float(v[1]), float(v[2]))
+        return (self._time_boot_ms(), float(p[0]), float(p[1]), float(p[2]), float(v[0]), float(v[1]), float(v[2]))
 
-    def _msg_global_position(self, t: int) -> Any:
+    def _msg_local_position(self, t: int) -> Any:
+        f = self._local_position_fields(t)
+        return None if f is None else m.MAVLink_local_position_ned_message(*f)
+
+    def _global_position_fields(self, t: int) -> tuple | None:
         est = self.estimate
         if not est.position_valid or self.estimator.origin is None:
             return None
@@ -1645,17 +1800,22 @@ class MockAutopilot:
         _, _, yaw = self._euler_ned()
         hdg = int(round(math.degrees(yaw) * 100.0)) % 36000
         cm = units.m_s_to_cm_s
-        return m.MAVLink_global_position_int_message(
-            self._time_boot_ms(), units.deg_to_degE7(lat), units.deg_to_degE7(lon), units.m_to_mm(alt),
-            units.m_to_mm(rel), cm(float(v[0])), cm(float(v[1])), cm(float(v[2])), hdg)
+        return (self._time_boot_ms(), units.deg_to_degE7(lat), units.deg_to_degE7(lon), units.m_to_mm(alt),
+                units.m_to_mm(rel), cm(float(v[0])), cm(float(v[1])), cm(float(v[2])), hdg)
 
-    def _msg_highres_imu(self, t: int) -> Any:
-        s = self._last_sensor
+    def _msg_global_position(self, t: int) -> Any:
+        f = self._global_position_fields(t)
+        return None if f is None else m.MAVLink_global_position_int_message(*f)
+
+    def _highres_imu_fields(self, t: int) -> tuple | None:
+        s = self._last_sensor  # HIL_SENSOR's payload: time_usec, xacc .. temperature, fields_updated, id
         if s is None:
             return None
-        return m.MAVLink_highres_imu_message(t, s.xacc, s.yacc, s.zacc, s.xgyro, s.ygyro, s.zgyro, s.xmag, s.ymag,
-                                             s.zmag, s.abs_pressure, s.diff_pressure, s.pressure_alt,
-                                             s.temperature, int(s.fields_updated) & 0xFFFF, 0)
+        return (t, *s[1:14], int(s[14]) & 0xFFFF, 0)
+
+    def _msg_highres_imu(self, t: int) -> Any:
+        f = self._highres_imu_fields(t)
+        return None if f is None else m.MAVLink_highres_imu_message(*f)
 
     def _msg_battery(self, t: int) -> Any:
         mv = units.saturate_int(self._battery_v * 1000.0, units.UINT16, nan_value=_UINT16_MAX)
@@ -1697,10 +1857,10 @@ class MockAutopilot:
         return m.MAVLink_extended_sys_state_message(m.MAV_VTOL_STATE_UNDEFINED, self._landed_state_code())
 
     def _msg_esc_status(self, t: int) -> Any:
-        e = self._esc
+        e = self._esc  # the simulator's ESC_STATUS payload: time_usec, rpm[4], voltage[4], current[4], index
         if e is None:
             return None
-        return MAVLink_esc_status_message(0, t, list(e.rpm), list(e.voltage), list(e.current))
+        return MAVLink_esc_status_message(0, t, list(e[1:5]), list(e[5:9]), list(e[9:13]))
 
     def _odometry_values(self) -> tuple[float, ...] | None:
         """ODOMETRY's x, y, z (local NED), q (FRD -> NED), vx, vy, vz (body FRD), rollspeed, pitchspeed,
@@ -1708,13 +1868,23 @@ class MockAutopilot:
         est = self.estimate
         if not est.valid:
             return None
-        p = units.enu_to_ned(est.position_m)
-        q = units.q_ned_frd_from_q_enu_flu(est.quaternion)
-        R = quat_to_rotation(q)  # FRD -> NED
-        v_body = R.T @ units.enu_to_ned(est.velocity_m_s)
-        w = units.flu_to_frd(est.body_rates_rad_s)
-        return (float(p[0]), float(p[1]), float(p[2]), float(q[0]), float(q[1]), float(q[2]), float(q[3]),
-                float(v_body[0]), float(v_body[1]), float(v_body[2]), float(w[0]), float(w[1]), float(w[2]))
+        # on floats, the operations of units.enu_to_ned / q_ned_frd_from_q_enu_flu / flu_to_frd and
+        # sim.frames.quat_to_rotation; the body twist is numpy's R.T @ v (OpenBLAS's rounding)
+        px, py, pz = est.position_m.tolist()
+        qw, qx, qy, qz = est.quaternion.tolist()
+        s = _S_HALF
+        w, x, y, z = s * (qw + qz), s * (qx + qy), s * (qx - qy), s * (qw - qz)
+        if w < 0.0:
+            w, x, y, z = -w, -x, -y, -z
+        self._R9[:] = (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+                       2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+                       2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))  # FRD -> NED
+        vx, vy, vz = est.velocity_m_s.tolist()
+        v = self._v3
+        v[:] = (vy, vx, -vz)
+        b0, b1, b2 = np.dot(self._RT, v).tolist()  # R.T @ v (the same BLAS gemv on the same transposed view)
+        r0, r1, r2 = est.body_rates_rad_s.tolist()
+        return (py, px, -pz, w, x, y, z, b0, b1, b2, r0, -r1, -r2)
 
     def _odometry_estimator_type(self) -> int:
         return m.MAV_ESTIMATOR_TYPE_NAIVE if self.config.estimator.kind == "groundtruth" else m.MAV_ESTIMATOR_TYPE_VIO
@@ -1735,23 +1905,29 @@ class MockAutopilot:
         v = self._odometry_values()
         if v is None:
             return False
-        # wire order: time_usec, x, y, z, q[4], vx, vy, vz, rates[3], pose_covariance[21],
-        # velocity_covariance[21], frame_id, child_frame_id, reset_counter, estimator_type, quality
-        ln.send_fields(_ODOMETRY, t, *v, *_NAN21, *_NAN21, _FRAME_LOCAL_NED, _FRAME_BODY_FRD, 0,
-                       self._odometry_estimator_type(), 100)
+        # wire order: time_usec, x, y, z, q[4], vx, vy, vz, rates[3], then the constant tail:
+        # pose_covariance[21], velocity_covariance[21], frame_id, child_frame_id, reset_counter,
+        # estimator_type, quality (its last byte is not zero: nothing of it is truncated)
+        try:
+            head = _ODOMETRY_HEAD.pack(t, *v)
+        except struct.error as e:
+            raise MavlinkLocalError(f"cannot pack ODOMETRY: {e}") from e
+        ln.out.append(ln.conn.send_payload(_ID_ODOMETRY, _ODOMETRY.crc_extra, head + self._odometry_tail,
+                                           "ODOMETRY"))
         return True
 
     def _fast_esc_status(self, ln: _ApiLink, t: int) -> bool:
         e = self._esc
         if e is None:
             return False
-        r, v, c = e.rpm, e.voltage, e.current
-        ln.send_fields(MAVLink_esc_status_message, t, r[0], r[1], r[2], r[3], v[0], v[1], v[2], v[3],
-                       c[0], c[1], c[2], c[3], 0)
+        ln.send_fields(MAVLink_esc_status_message, t, e[1], e[2], e[3], e[4], e[5], e[6], e[7], e[8],
+                       e[9], e[10], e[11], e[12], 0)
         return True
 
     def _fast_extended_sys_state(self, ln: _ApiLink, t: int) -> bool:
-        ln.send_fields(_EXTENDED_SYS_STATE, m.MAV_VTOL_STATE_UNDEFINED, self._landed_state_code())
+        # the payload (vtol_state, landed_state) of each landed state, packed once
+        ln.out.append(ln.conn.send_payload(_ID_EXTENDED_SYS_STATE, _EXTENDED_SYS_STATE.crc_extra,
+                                           _EXT_STATE_PAYLOAD[self._landed_state_code()], "EXTENDED_SYS_STATE"))
         return True
 
     def _msg_actuator_output_status(self, t: int) -> Any:
@@ -1787,13 +1963,15 @@ _K_SAT_POS, _K_SAT_NEG, _K_LP_D1, _K_LP_D2 = 17, 20, 23, 26
 # autopilot program does at start-up: loading numba and the kernel takes ~0.4 s, compiling it much longer,
 # which must not stall a lockstep step). None: the class's own step (bit-identical, ~100x slower).
 _KERNEL: Any = None
+# ... and the offboard actuator path's mixer (_px4_mix4 compiled), loaded with it. None: Px4Mixer's own.
+_MIX4: Any = None
 from controllers import kernel_layout as _KL  # noqa: E402
 
 
 def warm_up_compiled_baseline() -> bool:
     """Load (compile if needed) the PX4-style baseline's kernel and fly it from now on; False when the JIT
     is off or the kernel is not available (the class's step then flies, with the same results)."""
-    global _KERNEL
+    global _KERNEL, _MIX4
     if _KERNEL is not None:
         return True
     try:
@@ -1805,9 +1983,13 @@ def warm_up_compiled_baseline() -> bool:
         pid = _make_pid(VehicleParams(), ParamStore(), "speed_loop", 1000.0)
         P, S, cmd_a, tel = K.make_px4_pid_arrays(pid)
         K.px4_pid_step(P, S, np.zeros(_KL.MEAS_SIZE + pid.n), np.zeros(_KL.REF_SIZE), 0.0, cmd_a, tel)
+        import numba
+
+        mix4 = numba.njit(cache=True)(_px4_mix4)
+        mix4(_mix4_columns(_make_mixer("quad_x")), 0.0, 0.0, 0.0, 0.5)
     except Exception:  # noqa: BLE001 - no numba, a kernel that does not build: the class flies
         return False
-    _KERNEL = K
+    _KERNEL, _MIX4 = K, mix4
     return True
 
 
@@ -1827,43 +2009,9 @@ def _all_finite(values: Any) -> bool:
     return True
 
 
-def _quat_ok(q: Any) -> bool | None:
-    """None: a usable attitude quaternion; False: a component not finite; True: finite but not near unit."""
-    if not _all_finite(q):
-        return False
-    n2 = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]
-    return None if 0.25 < n2 < 2.25 else True
-
-
-def _hil_sensor_ok(msg: Any) -> bool:
-    return _all_finite((msg.xacc, msg.yacc, msg.zacc, msg.xgyro, msg.ygyro, msg.zgyro, msg.xmag, msg.ymag,
-                        msg.zmag, msg.abs_pressure, msg.diff_pressure, msg.pressure_alt, msg.temperature))
-
-
-def _truth_fault(msg: Any) -> bool | None:
-    """HIL_STATE_QUATERNION: None if usable, else True (out of range) / False (not finite)."""
-    if not _all_finite((msg.rollspeed, msg.pitchspeed, msg.yawspeed)):
-        return False
-    q = _quat_ok(msg.attitude_quaternion)
-    if q is not None:
-        return q
-    if abs(msg.lat) > _MAX_DEGE7_LAT or abs(msg.lon) > _MAX_DEGE7_LON:
-        return True
-    return None
-
-
-def _odometry_fault(msg: Any) -> bool | None:
-    """ODOMETRY from the simulator: None if usable, else True (out of range) / False (not finite)."""
-    if not _all_finite((msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)):
-        return False
-    return _quat_ok(msg.q)
-
-
-def _estimate_finite(est: StateEstimate) -> bool:
-    acc = 0.0
-    for a in (est.position_m, est.velocity_m_s, est.quaternion, est.euler_rad, est.body_rates_rad_s):
-        acc += float(a @ a)
-    return math.isfinite(acc)
+# The HIL payloads are float32 fields: a sum of a few of them is finite exactly when every one is (no
+# finite float32 values overflow a double sum; NaN and +-inf carry through it), so _on_hil_fields checks
+# a message's fields with one sum, and a quaternion is usable when it is also near unit (0.25 < |q|^2 < 2.25).
 
 
 def _as_id(param: float) -> int:
@@ -1898,10 +2046,29 @@ _BUILDERS = {
 
 
 # The streams a lockstep companion gets every HIL step, packed without message objects (same bytes).
+def _fast_from(cls: Any, fields: Any) -> Any:
+    """A _FAST_STREAMS packer from a method giving ``cls``'s fields in wire order (None: nothing to send)."""
+    def fast(ap: MockAutopilot, ln: _ApiLink, t: int) -> bool:
+        f = fields(ap, t)
+        if f is None:
+            return False
+        ln.out.append(ln.conn.send_fields(cls, *f))
+        return True
+    return fast
+
+
 _FAST_STREAMS = {
     _ID_ODOMETRY: MockAutopilot._fast_odometry,
     MAVLINK_MSG_ID_ESC_STATUS: MockAutopilot._fast_esc_status,
     m.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: MockAutopilot._fast_extended_sys_state,
+    m.MAVLINK_MSG_ID_ATTITUDE: _fast_from(m.MAVLink_attitude_message, MockAutopilot._attitude_fields),
+    m.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: _fast_from(m.MAVLink_attitude_quaternion_message,
+                                                     MockAutopilot._attitude_quaternion_fields),
+    m.MAVLINK_MSG_ID_LOCAL_POSITION_NED: _fast_from(m.MAVLink_local_position_ned_message,
+                                                    MockAutopilot._local_position_fields),
+    m.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: _fast_from(m.MAVLink_global_position_int_message,
+                                                     MockAutopilot._global_position_fields),
+    m.MAVLINK_MSG_ID_HIGHRES_IMU: _fast_from(m.MAVLink_highres_imu_message, MockAutopilot._highres_imu_fields),
 }
 
 
@@ -1924,6 +2091,8 @@ class _FlightControl:
         self._rate_t_prev: float | None = None
         self._meas = FrameMeasurement()
         self._ref = FlatReference()
+        self._mix_k: tuple | None = None  # (the mixer, its columns for _MIX4, its mix method): _mix_actuator
+        self._pid_finite = False  # healthy() found the baseline's memories finite and nothing has stepped it since
         params.on_change(self._param_changed)
 
     def set_rate_hz(self, rate_hz: float) -> None:
@@ -1932,11 +2101,13 @@ class _FlightControl:
             self.rate_hz = rate_hz
             self._pid = None
             self._k = None
+            self._pid_finite = False
 
     def _param_changed(self, name: str, value: float) -> None:
         if name.startswith(("MPC_", "MC_")):
             self._pid = None  # rebuilt with the new gains at the next use
             self._k = None
+            self._pid_finite = False
         elif name == "THR_MDL_FAC":
             self._mixer = None
 
@@ -1944,6 +2115,7 @@ class _FlightControl:
         """Integrators and filter memories to zero; ``hard`` also rebuilds the baseline and mixer
         at their next use (after a fault nothing of their state is trusted)."""
         self._k = None  # repacked from the reset object at its next use
+        self._pid_finite = False
         if self._pid is not None:
             self._pid.reset()
         if hard:
@@ -1954,12 +2126,19 @@ class _FlightControl:
     def healthy(self, u: np.ndarray | None) -> bool:
         """The outputs (None: idle) and the baseline's memories (integrators, filters) are finite."""
         if u is not None:
-            u = np.asarray(u, dtype=float)
-            if not math.isfinite(float(u @ u)):
-                return False
+            if type(u) is tuple:  # four floats (_mix_actuator): finite squares far from overflow need no numpy
+                a, b, c, d = u
+                if not (a * a + b * b + c * c + d * d < 1e300):
+                    v = np.asarray(u, dtype=float)
+                    if not math.isfinite(float(v @ v)):
+                        return False
+            else:
+                u = np.asarray(u, dtype=float)
+                if not math.isfinite(float(u @ u)):
+                    return False
         pid = self._pid
-        if pid is None:
-            return True
+        if pid is None or self._pid_finite:
+            return True  # (nothing has stepped, reset or handed out the baseline since it was found finite)
         acc = 0.0
         k = self._k
         if k is not None:  # the compiled baseline's state: the same vectors, in the same order
@@ -1970,7 +2149,8 @@ class _FlightControl:
             if getattr(pid, "_dgyro", None) is not None:
                 d1, d2 = S[_K_LP_D1:_K_LP_D1 + 3], S[_K_LP_D2:_K_LP_D2 + 3]
                 acc += float(d1 @ d1) + float(d2 @ d2)
-            return math.isfinite(acc)
+            self._pid_finite = ok = math.isfinite(acc)
+            return ok
         for name in _PID_STATE:
             a = getattr(pid, name, None)
             if a is not None:
@@ -1978,7 +2158,8 @@ class _FlightControl:
         f = getattr(pid, "_dgyro", None)
         if f is not None:
             acc += float(f.d1 @ f.d1) + float(f.d2 @ f.d2)
-        return math.isfinite(acc)
+        self._pid_finite = ok = math.isfinite(acc)
+        return ok
 
     def on_mode_change(self, mode: str) -> None:
         # a new controller takes over: start its integrators from zero (PX4 resets on mode switches)
@@ -1996,6 +2177,7 @@ class _FlightControl:
             self._pid = _make_pid(self.nominal, self.params, self.esc_mode, self.rate_hz)
         if self._k is not None:
             self._sync_pid()
+        self._pid_finite = False  # the caller may step or change it
         return self._pid
 
     def _sync_pid(self) -> None:
@@ -2018,6 +2200,7 @@ class _FlightControl:
     def _position_step(self, ref: FlatReference, t_s: float) -> np.ndarray:
         """The baseline's step on self._meas and ref: the motor outputs. On the compiled kernel when it is
         loaded (warm_up_compiled_baseline) and takes this controller, else the class's own step."""
+        self._pid_finite = False
         if self._k is None:
             pid = self.pid()
             if _KERNEL is None or not _kernel_ok(pid):
@@ -2046,7 +2229,7 @@ class _FlightControl:
         mode = ap.mode
         sp = ap._setpoint
         if mode == "OFFBOARD" and sp.kind == "actuator":
-            u, saturated = _mix(self.mixer(), sp.controls)
+            u, saturated = self._mix_actuator(sp.controls)
             if saturated:
                 ap.statistics.mixer_saturations += 1
             ap._controls = sp.controls
@@ -2094,6 +2277,25 @@ class _FlightControl:
                 ref.position_m[2] = ap._takeoff_target_z
         return self._position_step(ref, t_s)
 
+    def _mix_actuator(self, controls: tuple[float, float, float, float]) -> tuple[Any, bool]:
+        """``_mix(self.mixer(), controls)``: on the compiled mixer (_MIX4, bit for bit Px4Mixer's outputs)
+        when it is loaded and the mixer is Px4Mixer's own for four motors, the outputs then as four floats."""
+        mixer = self.mixer()
+        mk = self._mix_k
+        if mk is None or mk[0] is not mixer or type(mixer).mix_with_status is not mk[2]:
+            mk = self._mix_k = (mixer, _mix4_columns(mixer), type(mixer).mix_with_status)
+        M = mk[1]
+        if M is None or _MIX4 is None:
+            return _mix(mixer, controls)
+        u0, u1, u2, u3, d = _MIX4(M, *controls)
+        u = (u0, u1, u2, u3)
+        # desaturated: the output differs from the plain linear mix (beyond float rounding). d is that
+        # difference with the kernel's own sum; numpy's table @ controls rounds its own way, a few ulps
+        # away, so only near the bound (or for NaN) is it numpy's difference that decides
+        if 0.5e-9 < d < 2e-9 or d != d:
+            return u, bool(np.abs(np.asarray(u) - mixer.table @ np.asarray(controls, dtype=float)).max() > 1e-9)
+        return u, d > 1e-9
+
     def _fill_measurement(self, est: StateEstimate) -> None:
         mm = self._meas
         mm.position_m[:] = est.position_m
@@ -2114,6 +2316,92 @@ def _mix(mixer: Any, controls: tuple[float, float, float, float]) -> tuple[np.nd
     # desaturated: the output differs from the plain linear mix (beyond float rounding)
     linear = mixer.table @ np.asarray(controls, dtype=float)
     return u, bool(np.abs(u - linear).max() > 1e-9)
+
+
+def _mix4_columns(mixer: Any) -> np.ndarray | None:
+    """_MIX4's M for ``mixer``: its roll, pitch, yaw, thrust columns (4 each), THR_MDL_FAC, the yaw stage's
+    top, 4 of scratch; None when the kernel does not run this mixer (another class, not 4 motors, or a
+    mix_with_status that is not Px4Mixer's own: wrapped, replaced)."""
+    from controllers.px4_mixer import _YAW_MAX_OUTPUT, Px4Mixer
+
+    fn = type(mixer).mix_with_status
+    if (type(mixer) is not Px4Mixer or mixer.n != 4 or getattr(fn, "__module__", None) != "controllers.px4_mixer"
+            or getattr(fn, "__qualname__", None) != "Px4Mixer.mix_with_status"):
+        return None
+    return np.array([*mixer._roll, *mixer._pitch, *mixer._yaw, *mixer._thr, mixer.thrust_model_factor,
+                     _YAW_MAX_OUTPUT, 0.0, 0.0, 0.0, 0.0])
+
+
+def _px4_mix4(M: np.ndarray, roll: float, pitch: float, yaw: float, thrust: float
+              ) -> tuple[float, float, float, float, float]:
+    """controllers.px4_mixer.Px4Mixer.mix_with_status's outputs for four motors (PX4 v1.13, airmode
+    disabled), the same operations in the same order, and the largest difference between them and
+    the linear mix of the inputs as given; compiled by warm_up_compiled_baseline (_MIX4). M:
+    _mix4_columns. Python's min/max kept as written (first argument unless the second is strictly
+    smaller/larger)."""
+    r0, p0, y0, t0 = roll, pitch, yaw, thrust
+    roll = -1.0 if roll < -1.0 else (1.0 if roll > 1.0 else roll)
+    pitch = -1.0 if pitch < -1.0 else (1.0 if pitch > 1.0 else pitch)
+    yaw = -1.0 if yaw < -1.0 else (1.0 if yaw > 1.0 else yaw)
+    thrust = 0.0 if thrust < 0.0 else (1.0 if thrust > 1.0 else thrust)
+    o = 18  # scratch: the outputs
+    for i in range(4):
+        M[o + i] = roll * M[i] + pitch * M[4 + i] + thrust * M[12 + i]
+    # mix_airmode_disabled: thrust (reduce only), roll, pitch; mix_yaw: add yaw, yaw against [0, 1.15],
+    # thrust (reduce only): _minimize_saturation's two passes each
+    for stage in range(5):
+        if stage == 0:
+            col, hi, reduce_only = 12, 1.0, True
+        elif stage == 1:
+            col, hi, reduce_only = 0, 1.0, False
+        elif stage == 2:
+            col, hi, reduce_only = 4, 1.0, False
+        elif stage == 3:
+            for i in range(4):
+                M[o + i] += yaw * M[8 + i]
+            col, hi, reduce_only = 8, M[17], False
+        else:
+            col, hi, reduce_only = 12, 1.0, True
+        for second in range(2):
+            k_min = 0.0
+            k_max = 0.0
+            for i in range(4):  # _desaturation_gain against [0, hi]
+                d = M[col + i]
+                if abs(d) < 1.1920929e-07:
+                    continue
+                out = M[o + i]
+                if out < 0.0:
+                    k = (0.0 - out) / d
+                    k_min = k if k < k_min else k_min
+                    k_max = k if k > k_max else k_max
+                if out > hi:
+                    k = (hi - out) / d
+                    k_min = k if k < k_min else k_min
+                    k_max = k if k > k_max else k_max
+            g = k_min + k_max
+            if second == 0:
+                if reduce_only and g > 0.0:
+                    break
+            else:
+                g = 0.5 * g
+            for i in range(4):
+                M[o + i] += g * M[col + i]
+    f = M[16]
+    a = (1.0 - f) / (2.0 * f) if f > 0.0 else 0.0
+    res = [0.0, 0.0, 0.0, 0.0]
+    dmax = 0.0
+    for i in range(4):
+        out = M[o + i]
+        if f > 0.0:  # thrust_to_output
+            u = -a + math.sqrt(a * a + (out / f if out > 0.0 else 0.0))
+        else:
+            u = out
+        u = 0.0 if u < 0.0 else (1.0 if u > 1.0 else u)
+        res[i] = u
+        e = abs(u - (r0 * M[i] + p0 * M[4 + i] + y0 * M[8 + i] + t0 * M[12 + i]))
+        if not e <= dmax:  # (NaN carries)
+            dmax = e
+    return res[0], res[1], res[2], res[3], dmax
 
 
 _PID_PARAMS = {
@@ -2173,6 +2461,7 @@ def _rate_control(fc: "_FlightControl", ap: MockAutopilot, est: StateEstimate, s
         rate_sp = pid._attitude(q, qd, 0.0) + ff
     else:
         rate_sp = units.frd_to_flu(sp.rates_frd)
+    fc._pid_finite = False
     tau = pid._rates(np.asarray(est.body_rates_rad_s, dtype=float), rate_sp, dt, first)
     u, sat, changed = fc.mixer().mix_with_status(float(tau[0]), -float(tau[1]), -float(tau[2]), sp.thrust)
     pid._sat_pos[:] = (sat.roll_pos, sat.pitch_neg, sat.yaw_neg)

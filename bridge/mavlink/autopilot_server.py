@@ -22,9 +22,14 @@ How it works. A thin loop around the sans-IO ``autopilot.MockAutopilot``:
   the command line or in a scenario) every API link signs and takes only
   validly signed frames (core.py, "Signing"). The key is never printed or
   written to the statistics.
-- One selector waits on every socket at most until the core's next timer
-  (``get_timer``) or 50 ms; every received chunk goes to the core with the
-  host monotonic clock in microseconds; whatever the core queued is sent.
+- One poll(2) waits on every socket at most until the core's next timer
+  (``get_timer``) or 50 ms; a ready socket is read once (one TCP chunk or one
+  datagram: poll reports it again while more is waiting), the chunk goes to
+  the core with the host monotonic clock in microseconds, and whatever the
+  core queued is sent at once (one datagram per API link, one send to the
+  simulator). In lockstep a HIL step so costs six system calls: the poll and
+  the read of the simulator's step, the companion's telemetry, the poll and the
+  read of its answer, the actuator message.
 
 ``serve_autopilot`` runs the loop until ``stop()``; ``cli_main(argv)`` is the
 command line (SIGINT/SIGTERM end it cleanly, ``--stats PATH`` writes the
@@ -36,6 +41,7 @@ from __future__ import annotations
 import argparse
 import errno
 import json
+import select
 import selectors
 import signal
 import socket
@@ -62,29 +68,85 @@ def _now_us() -> int:
     return time.monotonic_ns() // 1000
 
 
+class _Poller:
+    """``select.poll`` by file descriptor (one syscall per wait, no per-call Python bookkeeping), or the
+    same interface on ``selectors`` where the platform has no poll(2)."""
+
+    def __init__(self) -> None:
+        self._poll = select.poll() if hasattr(select, "poll") else None
+        self._sel = selectors.DefaultSelector() if self._poll is None else None
+        self.poll_fn = self._poll.poll if self._poll is not None else self.poll  # (timeout_ms) -> [(fd, events)]
+
+    def register(self, fd: int, mask: int) -> None:
+        if self._poll is not None:
+            self._poll.register(fd, mask)
+        else:
+            self._sel.register(fd, _to_sel(mask))  # type: ignore[union-attr]
+
+    def modify(self, fd: int, mask: int) -> None:
+        if self._poll is not None:
+            self._poll.modify(fd, mask)
+        else:
+            self._sel.modify(fd, _to_sel(mask))  # type: ignore[union-attr]
+
+    def unregister(self, fd: int) -> None:
+        try:
+            if self._poll is not None:
+                self._poll.unregister(fd)
+            else:
+                self._sel.unregister(fd)  # type: ignore[union-attr]
+        except (KeyError, ValueError, OSError):
+            pass
+
+    def poll(self, timeout_ms: int) -> list[tuple[int, int]]:
+        if self._poll is not None:
+            return self._poll.poll(timeout_ms)
+        return [(k.fd, (POLLIN if m & selectors.EVENT_READ else 0) | (POLLOUT if m & selectors.EVENT_WRITE else 0))
+                for k, m in self._sel.select(timeout_ms * 1e-3)]  # type: ignore[union-attr]
+
+    def close(self) -> None:
+        if self._sel is not None:
+            self._sel.close()
+
+
+POLLIN = getattr(select, "POLLIN", 1)
+POLLOUT = getattr(select, "POLLOUT", 4)
+_POLL_FAIL = getattr(select, "POLLERR", 8) | getattr(select, "POLLHUP", 16) | getattr(select, "POLLNVAL", 32)
+
+
+def _to_sel(mask: int) -> int:
+    return (selectors.EVENT_READ if mask & POLLIN else 0) | (selectors.EVENT_WRITE if mask & POLLOUT else 0)
+
+
 class HilClient:
     """The HIL link as PX4 makes it: TCP client with retries (or UDP to the simulator)."""
 
-    def __init__(self, endpoint: Endpoint, sel: selectors.BaseSelector, retry_s: float = 0.5) -> None:
-        self.endpoint, self.sel, self.retry_s = endpoint, sel, retry_s
+    def __init__(self, endpoint: Endpoint, poller: _Poller, retry_s: float = 0.5) -> None:
+        self.endpoint, self.poller, self.retry_s = endpoint, poller, retry_s
+        self.tcp = endpoint.scheme == "tcp"
         self.sock: socket.socket | None = None
+        self.fd = -1  # the socket's descriptor while there is one
         self.connected = False
         self._connecting = False
         self._next_try = 0.0
         self._out = bytearray()
+        self._mask = 0  # what the poller waits for on fd
         self.connects = 0
         self.bytes_in = self.bytes_out = 0
 
     def close(self) -> None:
         if self.sock is not None:
-            try:
-                self.sel.unregister(self.sock)
-            except (KeyError, ValueError):
-                pass
+            self.poller.unregister(self.fd)
             self.sock.close()
         self.sock = None
+        self.fd = -1
         self.connected = self._connecting = False
         self._out.clear()
+
+    def _watch(self, mask: int) -> None:
+        if mask != self._mask:
+            self._mask = mask
+            self.poller.modify(self.fd, mask)
 
     def maybe_connect(self, now_s: float) -> bool:
         """Start a connection attempt when due; True when the link just came up (UDP: at once)."""
@@ -99,8 +161,8 @@ class HilClient:
             # else connect() binds the one interface that routes to the simulator, never all of them
             s.connect((ep.host, ep.port))
             s.setblocking(False)
-            self.sock = s
-            self.sel.register(s, selectors.EVENT_READ, self)
+            self.sock, self.fd, self._mask = s, s.fileno(), POLLIN
+            self.poller.register(self.fd, POLLIN)
             self.connected = True
             self.connects += 1
             return True
@@ -111,9 +173,10 @@ class HilClient:
         if err not in (0, errno.EINPROGRESS, errno.EWOULDBLOCK):
             s.close()
             return False
-        self.sock = s
+        self.sock, self.fd = s, s.fileno()
         self._connecting = err != 0
-        self.sel.register(s, selectors.EVENT_WRITE if self._connecting else selectors.EVENT_READ, self)
+        self._mask = POLLOUT if self._connecting else POLLIN
+        self.poller.register(self.fd, self._mask)
         if not self._connecting:
             self.connected = True
             self.connects += 1
@@ -121,7 +184,8 @@ class HilClient:
         return False
 
     def on_event(self, mask: int) -> tuple[bool, bytes | None, bool]:
-        """(just connected, data or None, lost) for a selector event on this socket."""
+        """(just connected, data or None, lost) for a poll event on this socket: one recv per event (poll
+        reports the socket again while more is waiting)."""
         s = self.sock
         if s is None:
             return False, None, False
@@ -133,33 +197,48 @@ class HilClient:
             self._connecting = False
             self.connected = True
             self.connects += 1
-            self.sel.modify(s, selectors.EVENT_READ, self)
+            self._watch(POLLIN)
             self._flush()
             return True, None, False
-        if mask & selectors.EVENT_WRITE:
+        if mask & POLLOUT:
             self._flush()
-        if not (mask & selectors.EVENT_READ):
+        if not (mask & (POLLIN | _POLL_FAIL)):
             return False, None, False
-        tcp = self.endpoint.scheme == "tcp"
         try:
             data = s.recv(_RECV)
         except (BlockingIOError, InterruptedError):
             return False, None, False
         except OSError:
-            if not tcp:
+            if not self.tcp:
                 return False, None, False  # UDP: ICMP port unreachable, the simulator is not up yet
             data = b""  # TCP: reset by the peer, same as closed
-        if not data and tcp:
-            self.close()
-            return False, None, True
+        if not data:
+            if self.tcp:
+                self.close()
+                return False, None, True
+            return False, None, False
         self.bytes_in += len(data)
         return False, data, False
 
     def send(self, data: bytes) -> None:
         if not data or self.sock is None or not self.connected:
             return
-        self._out += data
-        self._flush()
+        if self._out:
+            self._out += data
+            self._flush()
+            return
+        try:  # the common case: nothing queued, the whole step goes out in one send
+            n = self.sock.send(data)
+        except (BlockingIOError, InterruptedError):
+            n = 0
+        except OSError:
+            if self.tcp:
+                self._out += data  # kept, as _flush keeps it (the loss shows as a read error or end of stream)
+            return  # UDP: nobody listening yet
+        self.bytes_out += n
+        if n < len(data):
+            self._out += data[n:]
+            self._watch(POLLIN | POLLOUT)
 
     def _flush(self) -> None:
         s = self.sock
@@ -169,23 +248,19 @@ class HilClient:
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:
-                if self.endpoint.scheme == "udp":
+                if not self.tcp:
                     self._out.clear()  # nobody listening yet
                 return
             self.bytes_out += n
             del self._out[:n]
         if s is not None and self.connected:
-            want = selectors.EVENT_READ | (selectors.EVENT_WRITE if self._out else 0)
-            try:
-                self.sel.modify(s, want, self)
-            except (KeyError, ValueError):
-                pass
+            self._watch(POLLIN | (POLLOUT if self._out else 0))
 
 
 class UdpLink:
     """A MAVLink API link: bound local UDP port; talks to its configured remote address only."""
 
-    def __init__(self, remote: Endpoint, local_port: int | None, sel: selectors.BaseSelector, index: int,
+    def __init__(self, remote: Endpoint, local_port: int | None, poller: _Poller, index: int,
                  bind_host: str = "127.0.0.1") -> None:
         if remote.scheme != "udp":
             raise ValueError(f"{remote.url()}: MAVLink API links are udp://HOST:PORT")
@@ -204,7 +279,8 @@ class UdpLink:
             s.close()
             raise
         self.sock = s
-        sel.register(s, selectors.EVENT_READ, self)
+        self.fd = s.fileno()
+        poller.register(self.fd, POLLIN)
         self.bytes_in = self.bytes_out = self.dropped = 0
         self.foreign_datagrams = 0  # from another address than the remote: dropped, never answered
         self.foreign_bytes = 0
@@ -213,7 +289,25 @@ class UdpLink:
     def local_port(self) -> int:
         return self.sock.getsockname()[1]
 
+    def read_one(self) -> bytes | None:
+        """One datagram from the remote, or None (none waiting, or one from another address: dropped and
+        counted). One recvfrom per poll event: poll reports the socket again while more are waiting."""
+        try:
+            data, addr = self.sock.recvfrom(_RECV)
+        except (BlockingIOError, InterruptedError):
+            return None
+        except OSError:
+            return None  # ICMP port unreachable: nobody listens on the remote port yet
+        if addr != self.remote:
+            self.foreign_datagrams += 1  # a stray or hostile sender: not our peer
+            self.foreign_bytes += len(data)
+            return None
+        self.peer = addr
+        self.bytes_in += len(data)
+        return data
+
     def read(self) -> list[bytes]:
+        """Every datagram waiting from the remote (others dropped and counted)."""
         out = []
         while True:
             try:
@@ -239,8 +333,14 @@ class UdpLink:
         if not data:
             return
         dest = self.remote
+        if len(data) <= 60000:  # whole messages per datagram (the usual: one step's telemetry)
+            try:
+                self.bytes_out += self.sock.sendto(data, dest)
+            except OSError:
+                self.dropped += len(data)
+            return
         view = memoryview(data)
-        # whole messages per datagram: split on our own frame boundaries only when large
+        # split on our own frame boundaries only when large
         for i in range(0, len(view), 60000):
             chunk = view[i:i + 60000]
             try:
@@ -282,53 +382,73 @@ def serve_autopilot(core: MockAutopilot, hil: Endpoint, links: Sequence[tuple[En
     statustexts_shown = core.statustexts_total
     if len(links) != len(core.links):
         raise ValueError(f"{len(links)} link endpoints for {len(core.links)} configured links")
-    sel = selectors.DefaultSelector()
+    poller = _Poller()
     api: list[UdpLink] = []
-    hil_link = HilClient(hil, sel)
+    hil_link = HilClient(hil, poller)
     wall0 = time.monotonic()
     reason = "stopped"
+    clock_ns = time.monotonic_ns
+    receive_hil, receive_api = core.receive_hil, core.receive_mavlink
+    out_hil, out_api, get_timer = core.data_to_send_hil, core.data_to_send, core.get_timer
+
+    def send_out() -> None:
+        """What the core queued: to the simulator, and one datagram per API link."""
+        d = out_hil()
+        if d:
+            hil_link.send(d)
+        for ln in api:
+            d = out_api(ln.index)
+            if d:
+                ln.send(d)
+
     try:
         for i, (ep, lp) in enumerate(links):
-            api.append(UdpLink(ep, lp, sel, i, bind_host))
+            api.append(UdpLink(ep, lp, poller, i, bind_host))
+        by_fd = {ln.fd: ln for ln in api}
         if on_ready is not None:
             on_ready([ln.local_port for ln in api])
         say(f"MAVLink: " + ", ".join(f"{bind_host}:{ln.local_port} -> {ln.remote[0]}:{ln.remote[1]}" for ln in api)
             + f"; simulator at {hil.url()}")
+        # One poll per wait, one read per ready socket; after each read the core's output goes out (one
+        # datagram per API link, one send to the simulator), as it has been queued.
+        poll = poller.poll_fn
+        timer = get_timer()
         while not stop():
-            now_s = time.monotonic()
-            if hil_link.maybe_connect(now_s):
-                say(f"connected to the simulator at {hil.url()}")
-                core.hil_connected(_now_us())
-            timer = core.get_timer()
-            now = _now_us()
-            timeout = _MAX_POLL_S if timer is None else min(_MAX_POLL_S, max(0.0, (timer - now) * 1e-6))
             if hil_link.sock is None:
-                timeout = min(timeout, max(0.0, hil_link._next_try - now_s))
-            for key, mask in sel.select(timeout):
-                obj = key.data
-                if obj is hil_link:
+                now_s = time.monotonic()
+                if hil_link.maybe_connect(now_s):
+                    say(f"connected to the simulator at {hil.url()}")
+                    core.hil_connected(clock_ns() // 1000)
+                timer = get_timer()
+            now = clock_ns() // 1000
+            wait_us = 50_000 if timer is None else min(50_000, max(0, timer - now))
+            if hil_link.sock is None:
+                wait_us = min(wait_us, max(0, int((hil_link._next_try - time.monotonic()) * 1e6)))
+            for fd, mask in poll((wait_us + 999) // 1000):
+                if fd == hil_link.fd:
                     up, data, lost = hil_link.on_event(mask)
                     if up:
                         say(f"connected to the simulator at {hil.url()}")
-                        core.hil_connected(_now_us())
+                        core.hil_connected(clock_ns() // 1000)
                     if data:
-                        core.receive_hil(data, _now_us())
+                        receive_hil(data, clock_ns() // 1000)
                     if lost:
                         say("simulator disconnected; retrying")
-                        core.hil_disconnected(_now_us())
-                elif isinstance(obj, UdpLink):
-                    for data in obj.read():
-                        core.receive_mavlink(data, _now_us(), obj.index)
-                hil_link.send(core.data_to_send_hil())
-                for ln in api:
-                    ln.send(core.data_to_send(ln.index))
-            now = _now_us()
-            timer = core.get_timer()
+                        core.hil_disconnected(clock_ns() // 1000)
+                else:
+                    ln = by_fd.get(fd)
+                    if ln is None:
+                        continue
+                    data = ln.read_one()
+                    if data is not None:
+                        receive_api(data, clock_ns() // 1000, ln.index)
+                send_out()
+            now = clock_ns() // 1000
+            timer = get_timer()  # (also the next wait's bound: nothing changes the core until then)
             if timer is not None and now >= timer:
                 core.handle_timer(now)
-            hil_link.send(core.data_to_send_hil())
-            for ln in api:
-                ln.send(core.data_to_send(ln.index))
+                send_out()
+                timer = get_timer()
             while statustexts_shown < core.statustexts_total:
                 k = core.statustexts_total - statustexts_shown
                 sev, text = core.statustexts[-k] if k <= len(core.statustexts) else (6, "...")
@@ -338,7 +458,7 @@ def serve_autopilot(core: MockAutopilot, hil: Endpoint, links: Sequence[tuple[En
         hil_link.close()
         for ln in api:
             ln.close()
-        sel.close()
+        poller.close()
     statistics = core.link_statistics()
     statistics["udp"] = {f"mavlink{ln.index}": ln.statistics() for ln in api}
     return AutopilotRunResult(reason, time.monotonic() - wall0, core.t_us, statistics, hil_link.connects)

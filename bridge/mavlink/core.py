@@ -38,6 +38,11 @@ message of the dialect is compared in tests/test_lean_step.py) without its
 second CRC pass, signature bookkeeping and per-call layout work: ~3 us instead
 of 7-13 us. ``send_fields`` / ``send_payload`` frame a payload packed by the
 caller (the hot messages of the HIL step) with the bytes ``send`` gives.
+``set_lean(decode, skip)`` (the mock autopilot's links) goes further on the way in: a checked frame of
+an id in ``decode`` becomes a tuple ``(msgid, payload fields, system, component)`` without any message
+object, one in ``skip`` is only counted, with the same statistics as a decoded frame (framing, CRC,
+signature checks and sequence tracking unchanged; a run of whole unsigned frames of those ids, a HIL
+step, is framed by a short fast loop that hands anything else to the general one).
 
 Cost of garbage. Runs of garbage are skipped by one C-level regular-expression
 search for the next plausible start; each plausible start costs one header
@@ -516,7 +521,24 @@ class MavlinkConnection:
         self._last_seq: dict[tuple[int, int], int] = {}
         self._info: dict[int, tuple[int, bytes]] = {}  # msgid -> (largest payload, CRC_EXTRA byte)
         self._plans: dict[int, tuple] = {}  # msgid -> how its payload's items become the constructor's arguments
+        self._lean: dict[int, tuple] | None = None  # set_lean: msgid -> (unpack_from, unpack, size, name, keep, crc)
         self.statistics = LinkStatistics()
+
+    def set_lean(self, decode: Sequence[int] = (), skip: Sequence[int] = ()) -> None:
+        """Light decoding for a hot link (the mock autopilot's HIL step). A checked frame (framing, CRC,
+        signature, statistics and sequence tracking exactly as for any frame) of an id in ``decode``
+        becomes the event ``(msgid, fields, system_id, component_id)`` instead of a pymavlink message:
+        ``fields`` the tuple ``cls.unpacker`` gives for its payload (wire order, arrays spread out,
+        MAVLink 2's truncated zeros restored), with no message object built; one of an id in ``skip``
+        is counted and dropped (no event). Other ids are decoded as before. ``set_lean()`` turns it off.
+        """
+        lean: dict[int, tuple] = {}
+        for keep, ids in ((False, skip), (True, decode)):
+            for msgid in ids:
+                cls = self._map[msgid]
+                u = cls.unpacker
+                lean[msgid] = (u.unpack_from, u.unpack, u.size, cls.msgname, keep, _EXTRA_BYTES[cls.crc_extra & 0xFF])
+        self._lean = lean or None
 
     # ------------------------------------------------------------------ receiving
     def receive_data(self, data: bytes | bytearray | memoryview) -> None:
@@ -594,9 +616,49 @@ class MavlinkConnection:
         buf, st = self._buf, self.statistics
         search, crc16, infos = _CANDIDATE.search, _mcrf4xx, self._info
         signing = self.signing
+        lean = self._lean
         n = len(buf)
         i = 0
         candidates = crc_bytes = garbage = bad_length = unknown = bad_crc = 0
+        if lean is not None and signing is None:
+            # set_lean's fast run: whole unsigned MAVLink 2 frames of lean ids back to back (a HIL step),
+            # each checked and counted exactly as the loop below does (count_frame_in, inlined here with
+            # the peer's last sequence number kept in a local over the run); the first byte that is anything
+            # else (garbage, a cut-off or bad frame, another id, a signed frame) goes to that loop
+            last_seq, mi, events = self._last_seq, st.messages_in, self._events
+            header, crc_at = _HEADER_V2_STRUCT.unpack_from, _CRC_STRUCT.unpack_from
+            frames = 0
+            key = seq0 = None  # the (system, component) of the run's last frame, and its sequence number
+            while n - i > 12:
+                stx, plen, iflags, _c, seq, sysid, compid, lo, hi = header(buf, i)
+                spec = lean.get(lo | (hi << 16))
+                if stx != _STX_V2 or iflags or not plen or spec is None or plen > spec[2]:
+                    break
+                crc_end = i + 10 + plen
+                if crc_end + 2 > n or crc_at(buf, crc_end)[0] != crc16(spec[5], crc16(buf[i + 1:crc_end], 0xFFFF)):
+                    break
+                frames += 1
+                crc_bytes += 10 + plen
+                name = spec[3]
+                mi[name] = mi.get(name, 0) + 1
+                if key is None or key[0] != sysid or key[1] != compid:
+                    if key is not None:
+                        last_seq[key] = seq0
+                    key = (sysid, compid)
+                    seq0 = last_seq.get(key)
+                if seq0 is not None:
+                    gap = (seq - seq0 - 1) & 0xFF
+                    if gap and gap != 255:
+                        st.drops += gap
+                seq0 = seq
+                if spec[4]:
+                    events.append((lo | (hi << 16), spec[0](buf, i + 10) if plen == spec[2] else
+                                   spec[1](bytes(buf[i + 10:crc_end]) + bytes(spec[2] - plen)), sysid, compid))
+                i = crc_end + 2
+            if key is not None:
+                last_seq[key] = seq0
+            candidates += frames
+            st.frames_in += frames
         while i < n:
             b = buf[i]
             avail = n - i
@@ -659,6 +721,24 @@ class MavlinkConnection:
             if signing is not None and not self._verify(buf, i, flen, b == _STX_V2, msgid):
                 i += flen  # a genuine frame (its CRC is good), refused whole: nothing to resync on inside
                 continue
+            if lean is not None:
+                spec = lean.get(msgid)
+                if spec is not None:  # set_lean: the payload's tuple (or nothing), accounted as _account_in does
+                    if b == _STX_V2:
+                        seq, sysid, compid = buf[i + 4], buf[i + 5], buf[i + 6]
+                    else:
+                        seq, sysid, compid = buf[i + 2], buf[i + 3], buf[i + 4]
+                    if spec[4]:
+                        size = spec[2]
+                        if plen == size:
+                            fields = spec[0](buf, i + hlen)
+                        else:
+                            fields = spec[1](bytes(buf[i + hlen:crc_end]) + bytes(size - plen))
+                    i += flen
+                    self.count_frame_in(seq, sysid, compid, spec[3])
+                    if spec[4]:
+                        self._events.append((msgid, fields, sysid, compid))
+                    continue
             try:
                 msg = self._decode(buf, i, hlen, plen, flen, msgid)
             except Exception:

@@ -147,6 +147,12 @@ class _GeoFrame:
     def __init__(self, origin: GeodeticOrigin) -> None:
         self.origin = origin
         self._home = _home_for(origin)
+        from sim import sensors
+
+        # sim.sensors.geodetic_to_local's radii of curvature at the origin, computed once (the same floats),
+        # for GroundTruthEstimator.on_truth_fields
+        self._r_lat, self._r_lon = sensors._radii(self._home)  # type: ignore[arg-type]
+        self._lat0, self._lon0, self._alt0 = float(self._home.lat_deg), float(self._home.lon_deg), float(self._home.alt_m)
 
     def to_local(self, lat_deg: float, lon_deg: float, alt_m: float) -> np.ndarray:
         return units.geodetic_to_local(lat_deg, lon_deg, alt_m, self._home)
@@ -202,75 +208,193 @@ class Estimator:
         self.estimate.t_us = t_us
         return self.estimate
 
+    # The mock autopilot's HIL step hands the hot messages over as payload tuples (core.set_lean: wire
+    # order, arrays spread out). An estimator that does not read a message costs nothing for it; one
+    # that reads it through on_truth/on_odometry gets a message-like view.
+    def on_truth_fields(self, f: tuple) -> None:
+        """``on_truth`` of HIL_STATE_QUATERNION's payload tuple."""
+        if type(self).on_truth is not Estimator.on_truth:
+            self.on_truth(_truth_view(f))
+
+    def on_odometry_fields(self, f: tuple) -> None:
+        """``on_odometry`` of ODOMETRY's payload tuple."""
+        if type(self).on_odometry is not Estimator.on_odometry:
+            self.on_odometry(_odometry_view(f))
+
+    @property
+    def reads_sensor(self) -> bool:
+        """Does ``on_sensor`` do anything (else the caller may skip it)?"""
+        return type(self).on_sensor is not Estimator.on_sensor
+
+    def update_checked(self, t_us: int) -> tuple[StateEstimate, bool]:
+        """``update(t_us)`` and whether the estimate is finite (``estimate_finite``)."""
+        est = self.update(t_us)
+        return est, estimate_finite(est)
+
+
+def estimate_finite(est: StateEstimate) -> bool:
+    """Every vector of the estimate finite, and the sum of their squares too (numpy's dot products)."""
+    acc = 0.0
+    for a in (est.position_m, est.velocity_m_s, est.quaternion, est.euler_rad, est.body_rates_rad_s):
+        acc += float(a @ a)
+    return math.isfinite(acc)
+
+
+class _View:
+    """Attribute access to a payload tuple's fields, for estimators written against pymavlink messages."""
+
+    def __init__(self, **fields: Any) -> None:
+        self.__dict__.update(fields)
+
+
+def _truth_view(f: tuple) -> _View:
+    return _View(time_usec=f[0], attitude_quaternion=list(f[1:5]), rollspeed=f[5], pitchspeed=f[6],
+                 yawspeed=f[7], lat=f[8], lon=f[9], alt=f[10], vx=f[11], vy=f[12], vz=f[13],
+                 ind_airspeed=f[14], true_airspeed=f[15], xacc=f[16], yacc=f[17], zacc=f[18])
+
+
+def _odometry_view(f: tuple) -> _View:
+    return _View(time_usec=f[0], x=f[1], y=f[2], z=f[3], q=list(f[4:8]), vx=f[8], vy=f[9], vz=f[10],
+                 rollspeed=f[11], pitchspeed=f[12], yawspeed=f[13], pose_covariance=list(f[14:35]),
+                 velocity_covariance=list(f[35:56]), frame_id=f[56], child_frame_id=f[57],
+                 reset_counter=f[58], estimator_type=f[59], quality=f[60])
+
+
+def _truth_fields(msg: Any) -> tuple:
+    """HIL_STATE_QUATERNION (a pymavlink message) as its payload tuple."""
+    return (msg.time_usec, *msg.attitude_quaternion, msg.rollspeed, msg.pitchspeed, msg.yawspeed, msg.lat,
+            msg.lon, msg.alt, msg.vx, msg.vy, msg.vz, msg.ind_airspeed, msg.true_airspeed, msg.xacc, msg.yacc,
+            msg.zacc)
+
+
+def _odometry_fields(msg: Any) -> tuple:
+    """ODOMETRY (a pymavlink message) as its payload tuple (the fields on_odometry reads; covariances 0)."""
+    return (msg.time_usec, msg.x, msg.y, msg.z, *msg.q, msg.vx, msg.vy, msg.vz, msg.rollspeed, msg.pitchspeed,
+            msg.yawspeed, *([0.0] * 42), msg.frame_id, msg.child_frame_id, 0, 0, 0)
+
+
+_S_HALF = math.sqrt(0.5)  # units._swap_quat's s
+_dot = np.dot
+_radians = math.radians
+_G0 = units.G0_M_S2
+_BODY_FRD = 12  # MAV_FRAME_BODY_FRD
+
 
 @dataclass(slots=True)
 class _TruthSample:
+    """One truth sample in internal frames; vectors as float tuples or arrays (numpy takes either)."""
+
     t_us: int
-    position_m: np.ndarray
-    velocity_m_s: np.ndarray
-    quaternion: np.ndarray
-    body_rates_rad_s: np.ndarray
+    position_m: Any
+    velocity_m_s: Any
+    quaternion: Any
+    body_rates_rad_s: Any
 
 
 class GroundTruthEstimator(Estimator):
-    """HIL_STATE_QUATERNION (position/velocity optionally from the simulator's ODOMETRY) with delay and noise."""
+    """HIL_STATE_QUATERNION (position/velocity optionally from the simulator's ODOMETRY) with delay and noise.
+
+    The per-step work is on floats (the HIL step's payload tuples, ``on_truth_fields`` /
+    ``on_odometry_fields``): the operations of the numpy formulation, in its order, so the same
+    floats (units.py's conversions, sim.sensors' projection, the filter below); only the body-to-NED
+    rotation of ODOMETRY's twist stays a numpy product (OpenBLAS's rounding).
+    """
 
     def __init__(self, config: EstimatorConfig, rng: np.random.Generator) -> None:
         super().__init__(config, rng)
         self._queue: deque[_TruthSample] = deque()
-        self._odom: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # t_us -> (pos ENU local, vel ENU)
-        self._odom_origin: np.ndarray | None = None
+        self._odom: dict[int, tuple[Any, Any]] = {}  # t_us -> (pos ENU local, vel ENU)
+        self._odom_origin: tuple[float, float, float] | None = None
         self._bias: np.ndarray | None = None  # the EKF2-like position bias (position_bias_std_m)
         self._bias_t = 0
+        self._kf: tuple[int, tuple, tuple, tuple] | None = None  # (t, p, v, a)
+        self._R = np.empty((3, 3))  # on_odometry_fields' rotation, filled in place (numpy's product on it)
+        self._R9 = self._R.reshape(9)
+        self._v = np.empty(3)
+        self.estimate = self._new_estimate()
+        c = config
+        # no noise, no bias: the estimate is the picked sample itself (update's float path)
+        self._plain = not (c.position_noise_m > 0 or any(c.position_bias_std_m) or c.velocity_noise_m_s > 0
+                           or c.attitude_noise_rad > 0 or c.rate_noise_rad_s > 0)
+
+    def _new_estimate(self) -> StateEstimate:
+        """A fresh estimate whose five vectors are views of one buffer (``_est16``: position, velocity,
+        quaternion, Euler angles, body rates), so update writes them with one assignment."""
+        buf = self._est16 = np.zeros(16)
+        buf[6] = 1.0
+        return StateEstimate(position_m=buf[0:3], velocity_m_s=buf[3:6], quaternion=buf[6:10],
+                             euler_rad=buf[10:13], body_rates_rad_s=buf[13:16])
 
     def reset(self) -> None:
         self._bias = None
         self._bias_t = 0
         super().reset()
+        self.estimate = self._new_estimate()
         self._queue.clear()
         self._odom.clear()
         self._odom_origin = None
-        self._kf: tuple[int, np.ndarray, np.ndarray, np.ndarray] | None = None  # (t, p, v, a)
-
-    def _dequantize(self, t: int, pos: np.ndarray, vel: np.ndarray, acc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        L = self.config.dequantize_gain
-        kf = self._kf
-        if L <= 0.0:
-            return pos, vel
-        if kf is None or not (0 < t - kf[0] < 100_000):
-            self._kf = (t, pos.copy(), vel.copy(), acc)
-            return pos, vel
-        dt = (t - kf[0]) * 1e-6
-        a_mid = 0.5 * (kf[3] + acc)
-        p = kf[1] + kf[2] * dt + 0.5 * a_mid * dt * dt
-        v = kf[2] + a_mid * dt
-        v += L * (vel - v)
-        p += L * (pos - p)
-        self._kf = (t, p, v, acc)
-        return p.copy(), v.copy()
+        self._kf = None  # (t, p, v, a)
 
     def on_truth(self, msg: Any) -> None:
-        lat, lon, alt = units.degE7_to_deg(msg.lat), units.degE7_to_deg(msg.lon), units.mm_to_m(msg.alt)
-        if self._geo is None:
+        self.on_truth_fields(_truth_fields(msg))
+
+    def on_truth_fields(self, f: tuple) -> None:
+        """HIL_STATE_QUATERNION's payload: time_usec, attitude_quaternion[4], rollspeed, pitchspeed,
+        yawspeed, lat, lon, alt, vx, vy, vz, ind_airspeed, true_airspeed, xacc, yacc, zacc."""
+        lat, lon, alt = f[8] * 1e-7, f[9] * 1e-7, f[10] * 1e-3  # units.degE7_to_deg, mm_to_m
+        geo = self._geo
+        if geo is None:
             self._set_origin(lat, lon, alt)
-        t = int(msg.time_usec)
-        q = units.q_enu_flu_from_q_ned_frd(msg.attitude_quaternion)
-        rates = units.frd_to_flu((msg.rollspeed, msg.pitchspeed, msg.yawspeed))
-        vel = units.ned_to_enu((units.cm_s_to_m_s(msg.vx), units.cm_s_to_m_s(msg.vy), units.cm_s_to_m_s(msg.vz)))
-        pos = self._geo.to_local(lat, lon, alt)
-        odo = self._odom.pop(t, None)
+            geo = self._geo
+        t = int(f[0])
+        # units.q_enu_flu_from_q_ned_frd: s (w + z, x + y, x - y, w - z), made w >= 0
+        w, x, y, z = f[1], f[2], f[3], f[4]
+        s = _S_HALF
+        qw = s * (w + z)
+        q: tuple = ((qw, s * (x + y), s * (x - y), s * (w - z)) if not qw < 0.0 else
+                    (-qw, -(s * (x + y)), -(s * (x - y)), -(s * (w - z))))
+        rates = (f[5], -f[6], -f[7])  # units.frd_to_flu
+        vel: tuple = (f[12] * 1e-2, f[11] * 1e-2, -(f[13] * 1e-2))  # units.ned_to_enu of cm/s -> m/s
+        # geo.to_local: sim.sensors.geodetic_to_local's arithmetic with the origin's radii computed once
+        d = lon - geo._lon0  # type: ignore[union-attr]
+        dlon = d if -180.0 <= d < 180.0 else (d + 180.0) % 360.0 - 180.0  # sim.sensors._wrap_deg
+        pos: tuple = (_radians(dlon) * geo._r_lon, _radians(lat - geo._lat0) * geo._r_lat,  # type: ignore[union-attr]
+                      alt - geo._alt0)  # type: ignore[union-attr]
+        odo = self._odom.pop(t, None) if self._odom else None
         if odo is not None and self.config.prefer_odometry:
             pos, vel = odo
         else:
-            acc = units.ned_to_enu((units.mG_to_m_s2(msg.xacc), units.mG_to_m_s2(msg.yacc),
-                                    units.mG_to_m_s2(msg.zacc)))
-            pos, vel = self._dequantize(t, pos, vel, acc)
-        self._queue.append(_TruthSample(t, pos, vel, q, rates))
+            g = _G0  # units.mG_to_m_s2, then ned_to_enu
+            acc = (f[17] * 1e-3 * g, f[16] * 1e-3 * g, -(f[18] * 1e-3 * g))
+            L = self.config.dequantize_gain
+            if L > 0.0:  # the dequantizing filter (class docstring), per axis
+                kf = self._kf
+                if kf is None or not (0 < t - kf[0] < 100_000):
+                    self._kf = (t, pos, vel, acc)
+                else:
+                    dt = (t - kf[0]) * 1e-6
+                    kp, kv, ka = kf[1], kf[2], kf[3]
+                    a0, a1, a2 = 0.5 * (ka[0] + acc[0]), 0.5 * (ka[1] + acc[1]), 0.5 * (ka[2] + acc[2])
+                    p0 = kp[0] + kv[0] * dt + 0.5 * a0 * dt * dt
+                    p1 = kp[1] + kv[1] * dt + 0.5 * a1 * dt * dt
+                    p2 = kp[2] + kv[2] * dt + 0.5 * a2 * dt * dt
+                    v0, v1, v2 = kv[0] + a0 * dt, kv[1] + a1 * dt, kv[2] + a2 * dt
+                    v0 += L * (vel[0] - v0)
+                    v1 += L * (vel[1] - v1)
+                    v2 += L * (vel[2] - v2)
+                    p0 += L * (pos[0] - p0)
+                    p1 += L * (pos[1] - p1)
+                    p2 += L * (pos[2] - p2)
+                    pos, vel = (p0, p1, p2), (v0, v1, v2)
+                    self._kf = (t, pos, vel, acc)
+        queue = self._queue
+        queue.append(_TruthSample(t, pos, vel, q, rates))
         # keep what a delayed read can still need, and a bounded backlog
-        while len(self._queue) > 2 and self._queue[1].t_us <= t - self.config.delay_us:
-            self._queue.popleft()
-        while len(self._queue) > 4096:
-            self._queue.popleft()
+        delay = self.config.delay_us
+        while len(queue) > 2 and queue[1].t_us <= t - delay:
+            queue.popleft()
+        while len(queue) > 4096:
+            queue.popleft()
 
     def on_odometry(self, msg: Any) -> None:
         """The simulator's ODOMETRY (local NED, float metres): position/velocity without quantization.
@@ -280,18 +404,31 @@ class GroundTruthEstimator(Estimator):
         It replaces the position/velocity of the truth sample with the same
         ``time_usec``, whichever of the two arrives first.
         """
+        self.on_odometry_fields(_odometry_fields(msg))
+
+    def on_odometry_fields(self, f: tuple) -> None:
+        """ODOMETRY's payload: time_usec, x, y, z, q[4], vx, vy, vz, ... child_frame_id at 57."""
         if not self.config.prefer_odometry:
             return
-        t = int(msg.time_usec)
-        v = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
-        if msg.child_frame_id == 12:  # MAV_FRAME_BODY_FRD: twist in body axes -> NED
-            v = quat_to_rotation(np.asarray(msg.q, dtype=float)) @ v
-        pos = units.ned_to_enu((msg.x, msg.y, msg.z))
-        if self._odom_origin is None:
-            self._odom_origin = pos.copy()
-        pos -= self._odom_origin
-        vel = units.ned_to_enu(v)
-        last = self._queue[-1] if self._queue else None
+        t = int(f[0])
+        if f[57] == _BODY_FRD:  # twist in body axes -> NED (quat_to_rotation(q) @ v, numpy's product)
+            w, x, y, z = float(f[4]), float(f[5]), float(f[6]), float(f[7])
+            self._R9[:] = (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+                           2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+                           2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
+            v = self._v
+            v[:] = (f[8], f[9], f[10])
+            v0, v1, v2 = _dot(self._R, v).tolist()  # (np.dot and @ are the same BLAS gemv here)
+        else:
+            v0, v1, v2 = float(f[8]), float(f[9]), float(f[10])
+        px, py, pz = float(f[2]), float(f[1]), -float(f[3])  # units.ned_to_enu
+        o = self._odom_origin
+        if o is None:
+            o = self._odom_origin = (px, py, pz)
+        pos = (px - o[0], py - o[1], pz - o[2])
+        vel = (v1, v0, -v2)
+        queue = self._queue
+        last = queue[-1] if queue else None
         if last is not None and last.t_us == t:
             last.position_m, last.velocity_m_s = pos, vel
             return
@@ -300,39 +437,77 @@ class GroundTruthEstimator(Estimator):
             for k in sorted(self._odom)[:-32]:
                 del self._odom[k]
 
-    def update(self, t_us: int) -> StateEstimate:
-        est = self.estimate
-        est.t_us = t_us
+    def _pick(self, t_us: int) -> _TruthSample | None:
         target = t_us - self.config.delay_us
+        queue = self._queue
+        n = len(queue)
+        if n:
+            last = queue[-1]
+            # the newest (no delay), the common case: what the scan below gives when every sample is <= target
+            if last.t_us <= target and (n == 1 or (n == 2 and queue[0].t_us <= target)):
+                return last
         pick = None
-        for s in self._queue:
+        for s in queue:
             if s.t_us <= target:
                 pick = s
             else:
                 break
-        if pick is None:
-            return est
-        cfg, rng = self.config, self.rng
-        pos, vel, q, rates = pick.position_m, pick.velocity_m_s, pick.quaternion, pick.body_rates_rad_s
-        if cfg.position_noise_m > 0:
-            pos = pos + rng.normal(0.0, cfg.position_noise_m, 3)
-        if any(cfg.position_bias_std_m):
-            pos = pos + self._position_bias(pick.t_us)
-        if cfg.velocity_noise_m_s > 0:
-            vel = vel + rng.normal(0.0, cfg.velocity_noise_m_s, 3)
-        if cfg.attitude_noise_rad > 0:
-            d = rng.normal(0.0, cfg.attitude_noise_rad, 3) * 0.5
-            q = quat_normalize(quat_multiply(q, np.array([1.0, d[0], d[1], d[2]])))
-        if cfg.rate_noise_rad_s > 0:
-            rates = rates + rng.normal(0.0, cfg.rate_noise_rad_s, 3)
-        est.position_m[:] = pos
-        est.velocity_m_s[:] = vel
-        est.quaternion[:] = q
-        est.euler_rad[:] = quat_to_euler(q)
-        est.body_rates_rad_s[:] = rates
-        est.attitude_valid = est.position_valid = True
-        return est
+        return pick
 
+    def update(self, t_us: int) -> StateEstimate:
+        return self.update_checked(t_us)[0]
+
+    def update_checked(self, t_us: int) -> tuple[StateEstimate, bool]:
+        est = self.estimate
+        est.t_us = t_us
+        pick = self._pick(t_us)
+        if pick is None:
+            return est, estimate_finite(est)
+        pos, vel, q, rates = pick.position_m, pick.velocity_m_s, pick.quaternion, pick.body_rates_rad_s
+        if not self._plain:
+            cfg, rng = self.config, self.rng
+            if cfg.position_noise_m > 0:
+                pos = pos + rng.normal(0.0, cfg.position_noise_m, 3)
+            if any(cfg.position_bias_std_m):
+                pos = pos + self._position_bias(pick.t_us)
+            if cfg.velocity_noise_m_s > 0:
+                vel = vel + rng.normal(0.0, cfg.velocity_noise_m_s, 3)
+            if cfg.attitude_noise_rad > 0:
+                d = rng.normal(0.0, cfg.attitude_noise_rad, 3) * 0.5
+                q = quat_normalize(quat_multiply(np.asarray(q, dtype=float), np.array([1.0, d[0], d[1], d[2]])))
+            if cfg.rate_noise_rad_s > 0:
+                rates = rates + rng.normal(0.0, cfg.rate_noise_rad_s, 3)
+            est.position_m[:] = pos
+            est.velocity_m_s[:] = vel
+            est.quaternion[:] = q
+            est.euler_rad[:] = quat_to_euler(q)
+            est.body_rates_rad_s[:] = rates
+            est.attitude_valid = est.position_valid = True
+            return est, estimate_finite(est)
+        # sim.frames.quat_to_euler on floats
+        w, x, y, z = q
+        phi = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+        sn = 2 * (w * y - z * x)
+        theta = math.asin(1.0 if sn > 1.0 else (-1.0 if sn < -1.0 else sn))
+        psi = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+        p0, p1, p2 = pos
+        v0, v1, v2 = vel
+        r0, r1, r2 = rates
+        buf = self._est16
+        if est.position_m.base is buf:  # (the estimate's own buffer, as _new_estimate made it)
+            buf[:] = (p0, p1, p2, v0, v1, v2, w, x, y, z, phi, theta, psi, r0, r1, r2)
+        else:
+            est.position_m[:] = pos
+            est.velocity_m_s[:] = vel
+            est.quaternion[:] = q
+            est.euler_rad[:] = (phi, theta, psi)
+            est.body_rates_rad_s[:] = rates
+        est.attitude_valid = est.position_valid = True
+        # finite: numpy's sum of the vectors' dot products is finite when this plain sum of squares is far
+        # from overflowing (NaN and inf fail the comparison); only near (or beyond) it ask numpy itself
+        ss = (p0 * p0 + p1 * p1 + p2 * p2 + v0 * v0 + v1 * v1 + v2 * v2 + w * w + x * x + y * y + z * z
+              + phi * phi + theta * theta + psi * psi + r0 * r0 + r1 * r1 + r2 * r2)
+        return est, (True if ss < 1e300 else estimate_finite(est))
 
     def _position_bias(self, t_us: int) -> np.ndarray:
         """The Gauss-Markov bias at t_us (exact discretisation: b = a b + sqrt(1 - a^2) sigma n)."""
