@@ -904,6 +904,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = ap.parse_args(argv)
     to_stdout = args.json == "-"
     table_out = sys.stderr if to_stdout else sys.stdout
+    if args.json is not None and not to_stdout:
+        # checked before minutes of measuring, not after
+        folder = os.path.dirname(os.path.abspath(args.json))
+        if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
+            print(f"quadlink bench: --json {args.json}: cannot write there (no such folder, or not writable: "
+                  f"{folder})", file=sys.stderr)
+            return 2
 
     def log(msg: str) -> None:
         print(f"quadlink bench: {msg}", file=sys.stderr, flush=True)
@@ -916,8 +923,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         if to_stdout:
             sys.stdout.write(text)
         else:
-            with open(args.json, "w", encoding="utf-8") as f:
-                f.write(text)
+            try:
+                with open(args.json, "w", encoding="utf-8") as f:
+                    f.write(text)
+            except OSError as e:  # the folder went away meanwhile: the results still reach the user
+                print(f"quadlink bench: cannot write {args.json} ({e.strerror}); the JSON follows on stdout",
+                      file=sys.stderr)
+                sys.stdout.write(text)
+                return 1
     return 0
 
 

@@ -81,3 +81,12 @@ def test_the_table_reports_a_px4_run_and_a_failed_one(bench: dict) -> None:
     assert rows["PX4 v1.15 lockstep chain (paper_px4)"][0] == "5.00x RT"
     failed = {a for a, _, _ in table_rows({**bench, "px4": {"status": "failed", "error": "no PX4"}})}
     assert not any("PX4" in a for a in failed)
+
+
+def test_a_json_path_that_cannot_be_written_is_refused_before_measuring(tmp_path) -> None:
+    target = tmp_path / "no-such-folder" / "bench.json"
+    proc = subprocess.run([sys.executable, "-m", "bridge.bench", "--quick", "--json", str(target)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert "cannot write there" in proc.stderr and "Traceback" not in proc.stderr
+    assert "hot-path steps" not in proc.stderr  # refused before any measurement started
