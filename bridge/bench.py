@@ -764,8 +764,12 @@ def run_bench(*, quick: bool = False, scenario: str = "scenarios/paper_simulink.
     if mps and mock.get("hil_step_us"):
         floor_us = mps * (codec["encode_us"] + codec["decode_us"]) + res["socket_limit"]["tcp_round_trip_us"] \
             + res["socket_limit"]["udp_round_trip_us"]
+        # the same without the codec: the lean steps' kernels frame and decode a step in ~2 us, so what
+        # the sockets take is the floor left for a chain that does nothing else
+        socket_us = res["socket_limit"]["tcp_round_trip_us"] + res["socket_limit"]["udp_round_trip_us"]
         res["floor"] = {"step_us": floor_us, "real_time_factor": mock["hil_step_us"] / floor_us,
-                        "mock_fraction_of_floor": (mock["real_time_factor"] or 0.0) / (mock["hil_step_us"] / floor_us)}
+                        "mock_fraction_of_floor": (mock["real_time_factor"] or 0.0) / (mock["hil_step_us"] / floor_us),
+                        "socket_step_us": socket_us, "socket_real_time_factor": mock["hil_step_us"] / socket_us}
     from .px4_sitl import default_launcher
 
     launcher = default_launcher()
@@ -827,6 +831,9 @@ def table_rows(r: dict[str, Any]) -> list[tuple[str, str, str]]:
         fl = r["floor"]
         rows.append(("codec + socket floor of the chain", _fmt(fl["real_time_factor"], "x RT", 1),
                      f"{mk['messages_per_step']:.1f} messages a step; mock at {100 * fl['mock_fraction_of_floor']:.0f} % of it"))
+        if fl.get("socket_real_time_factor"):
+            rows.append(("socket floor alone (2 loopback round trips a step)", _fmt(fl["socket_real_time_factor"], "x RT", 0),
+                         f"{fl['socket_step_us']:.1f} us a step: what is left when framing costs nothing"))
     px = r.get("px4")
     if px and px.get("status") != "failed":
         rows.append((f"PX4 {px['version']} lockstep chain (paper_px4)", _fmt(px["real_time_factor"], "x RT", 2),

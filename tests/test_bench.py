@@ -31,6 +31,8 @@ REQUIRED = (
     "offboard_latency.median_us",
     "offboard_latency.p99_us",
     "peak_rss_mib",
+    "floor.real_time_factor",
+    "floor.socket_real_time_factor",
 )
 
 
