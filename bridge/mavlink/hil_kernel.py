@@ -121,13 +121,16 @@ def _cog_cdeg(vn, ve):
 
 # ----------------------------------------------------------------------------- the actuators in
 @kernel
-def decode_actuators(frame, f4, u4, controls, head):
-    """One unsigned MAVLink 2 HIL_ACTUATOR_CONTROLS frame (the caller checked its header and length):
-    False when its CRC is wrong; else True with controls[16] (float32 -> float64) and head = time_usec,
-    flags, mode (uint64), as the parser decodes them (trailing zeros restored)."""
+def decode_actuators(frame, n, f4, u4, controls, head):
+    """``frame[:n]`` (bytes or uint8) when it is exactly one unsigned MAVLink 2 HIL_ACTUATOR_CONTROLS frame
+    with a good CRC: True with controls[16] (float32 -> float64) and head = time_usec, flags, mode (uint64),
+    as the parser decodes them (trailing zeros restored); False for anything else."""
+    plen = n - 12
+    if (plen < 1 or plen > LEN_ACTUATORS or frame[0] != 0xFD or frame[1] != plen or frame[2] != 0
+            or frame[7] != ID_ACTUATORS or frame[8] != 0 or frame[9] != 0):
+        return False
     if not crc_ok(frame, 0, _X_ACT):
         return False
-    plen = frame[1]
     # wire order: time_usec Q, flags Q, controls 16f, mode B
     head[0] = get_uint(frame, HEADER_LEN, plen, 0, 8)
     head[1] = get_uint(frame, HEADER_LEN, plen, 8, 8)
@@ -348,11 +351,7 @@ class LeanHilStep:
     def actuators(self, data: bytes) -> tuple[int, int, int, list[float]] | None:
         """(time_usec, flags, mode, controls) of ``data`` when it is exactly one unsigned MAVLink 2
         HIL_ACTUATOR_CONTROLS frame with a good CRC; None otherwise (the parser takes it)."""
-        plen = len(data) - 12
-        if (plen < 1 or plen > LEN_ACTUATORS or data[0] != 0xFD or data[1] != plen or data[2] != 0
-                or data[7] != ID_ACTUATORS or data[8] != 0 or data[9] != 0):
-            return None
-        if not decode_actuators(np.frombuffer(data, dtype=np.uint8), self.f4, self.u4, self.controls, self.head):
+        if not decode_actuators(data, len(data), self.f4, self.u4, self.controls, self.head):
             return None
         self.conn.account_frame(len(data), data[4], data[5], data[6], "HIL_ACTUATOR_CONTROLS")
         h = self.head
