@@ -185,8 +185,27 @@ def _new_figure(rows: int, cols: int, title: str, width: float | None = None) ->
     return fig, axes
 
 
+def _bottom_time_labels_only(fig: Figure) -> None:
+    """Hide the x tick numbers of a panel when the panel at the bottom of its column shows the same
+    x range (the time axis of every paper figure): one row of numbers per column, as on shared axes,
+    and ~5 % less drawing (tick labels are text, the slow part)."""
+    bottom: dict[int, Any] = {}
+    for a in fig.axes:
+        spec = a.get_subplotspec() if hasattr(a, "get_subplotspec") else None
+        if spec is not None and spec.is_last_row() and a.get_visible() and a.axison and a.name == "rectilinear":
+            bottom[spec.colspan.start] = a
+    for a in fig.axes:
+        spec = a.get_subplotspec() if hasattr(a, "get_subplotspec") else None
+        if spec is None or spec.is_last_row() or a.name != "rectilinear":
+            continue
+        b = bottom.get(spec.colspan.start)
+        if b is not None and b.get_xlim() == a.get_xlim() and b.get_xscale() == a.get_xscale():
+            a.tick_params(axis="x", labelbottom=False)
+
+
 def _save(fig: Figure, out_dir: Path, name: str) -> str:
     filename = f"{name}.png"
+    _bottom_time_labels_only(fig)
     # zlib level 1: a third of the encoding time of the default 6, for PNGs ~15 % larger.
     fig.savefig(out_dir / filename, dpi=DPI, pil_kwargs={"compress_level": 1})
     return filename
@@ -597,6 +616,198 @@ _FIGURE_COST = {"fig13_motor_speed_estimators": 4.8, "fig11_current": 4.5, "fig1
                 "fig10_motor_speed": 3.7, "fig12_estimators": 3.2, "fig12b_estimators_attitude": 3.1,
                 "fig08_attitude": 3.0, "fig07_velocity": 2.9, "fig09_rates": 2.9, "fig06_position": 2.7,
                 "fig04_wind": 2.3, "fig05_trajectory_3d": 0.9}
+
+
+# ----------------------------------------------------------------------------- drawing workers started early
+
+class EarlyFigureWorkers:
+    """Drawing processes forked before a run's loop, warmed while the other core would idle.
+
+    ``start()`` forks one child at the start of ``run_inprocess``: it imports matplotlib and draws a
+    throwaway figure (fonts, mathtext grammar, the Agg renderer: ~0.5 s that would otherwise come
+    after the loop), then forks its siblings (one process per usable core, all warm) and every one
+    waits. ``draw()`` sends them the log's path; each reads ``log.f64`` itself and takes figures one
+    at a time, dearest first, from a shared pipe (one byte a figure), so they finish together. A
+    figure that fails says so in its result, as in ``write_plots``; a figure whose worker died is
+    drawn again by ``write_plots`` here. The workers end when the parent closes its pipes (``close``,
+    also on any error) and, on Linux, when the parent dies (PR_SET_PDEATHSIG): none is left behind.
+    """
+
+    def __init__(self, pid: int, n: int, ctl_w: list[int], task_w: int, res_r: list[int]) -> None:
+        self.pid, self.n = pid, n
+        self._ctl_w, self._task_w, self._res_r = ctl_w, task_w, res_r
+
+    @classmethod
+    def start(cls, workers: int | None = None) -> EarlyFigureWorkers | None:
+        """Fork the workers (default: one per usable core); None where that is not worth it or not safe."""
+        n = min(len(FIGURES), workers if workers is not None else _usable_cores())
+        if n < 2 or not _fork_is_safe():
+            return None
+        ctl = [os.pipe() for _ in range(n)]
+        res = [os.pipe() for _ in range(n)]
+        task_r, task_w = os.pipe()
+        try:
+            pid = os.fork()
+        except OSError:
+            for fd in [task_r, task_w] + [f for p in ctl + res for f in p]:
+                os.close(fd)
+            return None
+        if pid == 0:  # the first worker: never returns into the caller's stack
+            code = 1
+            try:
+                for fd in [task_w] + [w for _, w in ctl] + [r for r, _ in res]:
+                    os.close(fd)
+                code = _early_worker_main([r for r, _ in ctl], task_r, [w for _, w in res])
+            finally:
+                os._exit(code)
+        for fd in [task_r] + [r for r, _ in ctl] + [w for _, w in res]:
+            os.close(fd)
+        return cls(pid, n, [w for _, w in ctl], task_w, [r for r, _ in res])
+
+    def draw(self, log_path: Path, out: Path, tel: Sequence[str],
+             only: Iterable[str] | None = None) -> list[FigureResult]:
+        """The figures of ``write_plots(read_log(log_path), out, tel, only=only)``, drawn by the workers."""
+        import pickle
+
+        out.mkdir(parents=True, exist_ok=True)
+        jobs = [k for k, _ in FIGURES if only is None or k in set(only)]
+        index = {k: i for i, (k, _) in enumerate(FIGURES)}
+        got: dict[str, FigureResult] = {}
+        try:
+            msg = pickle.dumps((str(log_path), str(out), tuple(tel)))
+            for fd in self._ctl_w:
+                _write_all(fd, len(msg).to_bytes(8, "little") + msg)
+            order = sorted(jobs, key=lambda k: -_FIGURE_COST.get(k, 1.0))
+            _write_all(self._task_w, bytes(index[k] for k in order))
+        except OSError:  # a worker is gone: what the others drew is kept, the rest is drawn below
+            pass
+        finally:
+            self._close_writers()
+        for fd in self._res_r:
+            for f in _read_results(fd):
+                got[f.key] = f
+        self.close()
+        missing = [k for k in jobs if k not in got]
+        if missing:  # a worker died (killed, out of memory): draw its figures here, in this process
+            from .logging import read_log
+
+            for f in write_plots(read_log(log_path), out, tel, only=missing, workers=1):
+                got[f.key] = f
+        return [got[k] for k in jobs]
+
+    def _close_writers(self) -> None:
+        for fd in self._ctl_w + [self._task_w]:
+            with contextlib.suppress(OSError):
+                os.close(fd)
+        self._ctl_w, self._task_w = [], -1
+
+    def close(self) -> None:
+        """End the workers (they see their pipes close) and reap the first one; idempotent."""
+        self._close_writers()
+        for fd in self._res_r:
+            with contextlib.suppress(OSError):
+                os.close(fd)
+        self._res_r = []
+        if self.pid:
+            with contextlib.suppress(ChildProcessError, OSError):
+                os.waitpid(self.pid, 0)
+            self.pid = 0
+
+
+def _write_all(fd: int, data: bytes) -> None:
+    view = memoryview(data)
+    while view:
+        view = view[os.write(fd, view):]
+
+
+def _read_exact(fd: int, n: int) -> bytes | None:
+    buf = b""
+    while len(buf) < n:
+        chunk = os.read(fd, n - len(buf))
+        if not chunk:
+            return None
+        buf += chunk
+    return buf
+
+
+def _read_results(fd: int) -> list[FigureResult]:
+    """The FigureResults a worker sent (length-prefixed pickles) until it closed its pipe or died."""
+    import pickle
+
+    out: list[FigureResult] = []
+    with contextlib.suppress(OSError, pickle.UnpicklingError, EOFError):
+        while (head := _read_exact(fd, 8)) is not None:
+            body = _read_exact(fd, int.from_bytes(head, "little"))
+            if body is None:
+                break
+            out.append(pickle.loads(body))
+    return out
+
+
+def _die_with_parent() -> None:
+    """Linux: SIGKILL this process when the one that forked it ends (belt and braces beside the pipes)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle; it closes the pipes
+    with contextlib.suppress(OSError, AttributeError):
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+
+
+def _warm_up() -> None:
+    """Draw and encode one small throwaway figure: loads the fonts and builds the renderer's caches."""
+    fig, ax = _new_figure(1, 2, r"warm-up $x_1$")
+    for a in ax.flat:
+        a.plot([0.0, 1.0], [0.0, 1.0], label=r"$\xi_{x,1}$", **MEAS)
+        _finish(a, r"$e_{x 1}$ [m]", legend=True)
+    fig.savefig(io.BytesIO(), dpi=DPI, format="png", pil_kwargs={"compress_level": 1})
+
+
+def _early_worker_main(ctl_r: list[int], task_r: int, res_w: list[int]) -> int:
+    """The first worker: warm up, fork the others, then each draws what it takes from the task pipe."""
+    import gc
+    import pickle
+
+    _die_with_parent()
+    parent = os.getppid()
+    _import_matplotlib()
+    _warm_up()
+    me = 0
+    kids: list[int] = []
+    for i in range(1, len(ctl_r)):
+        try:
+            pid = os.fork()
+        except OSError:
+            break
+        if pid == 0:
+            me, kids = i, []
+            _die_with_parent()  # with the first worker, which waits for its siblings before it ends
+            break
+        kids.append(pid)
+    for i in range(len(ctl_r)):
+        if i != me:
+            os.close(ctl_r[i])
+            os.close(res_w[i])
+    if me == 0 and os.getppid() != parent:
+        return 1  # the run ended while warming up
+    gc.disable()  # as _worker_init: the figures' reference cycles die with the process
+    head = _read_exact(ctl_r[me], 8)
+    body = _read_exact(ctl_r[me], int.from_bytes(head, "little")) if head is not None else None
+    if body is not None:  # else the run ended without figures: nothing to draw
+        from .logging import read_log
+
+        log_path, out, tel = pickle.loads(body)
+        log = read_log(Path(log_path))
+        while (b := os.read(task_r, 1)):
+            key, fn = FIGURES[b[0]]
+            msg = pickle.dumps(_draw_one(key, fn, log, Path(out), tel))
+            _write_all(res_w[me], len(msg).to_bytes(8, "little") + msg)
+    os.close(res_w[me])
+    for pid in kids:
+        with contextlib.suppress(ChildProcessError, OSError):
+            os.waitpid(pid, 0)
+    return 0
 
 
 # ----------------------------------------------------------------------------- runs through MAVLink

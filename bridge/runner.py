@@ -171,6 +171,23 @@ def run_inprocess(scenario: Scenario, out_dir: str | os.PathLike[str] | None = N
     (bridge.compiled_loop, True), the Python objects step by step (False), or the compiled loop where
     it covers the scenario and numba is on (None); the summary's ``loop`` says which flew.
     """
+    early = None
+    if write_report and figures:
+        # The figures' workers, forked now (no thread yet) to import and warm matplotlib on the core
+        # that idles while this one loads the compiled loop and flies; they draw after the loop.
+        from .report import EarlyFigureWorkers
+
+        early = EarlyFigureWorkers.start()
+    try:
+        return _run_inprocess(scenario, out_dir, progress=progress, write_report=write_report, figures=figures,
+                              compiled=compiled, early=early)
+    finally:
+        if early is not None:
+            early.close()  # idempotent: ends workers that did not draw (an error, a run too long for them)
+
+
+def _run_inprocess(scenario: Scenario, out_dir: str | os.PathLike[str] | None, *, progress: bool | None,
+                   write_report: bool, figures: bool, compiled: bool | None, early: Any) -> RunResult:
     ctrl_name = scenario.controller.name
     out = Path(out_dir) if out_dir is not None else default_out_dir(scenario, ctrl_name)
     out.mkdir(parents=True, exist_ok=True)
@@ -310,7 +327,7 @@ def run_inprocess(scenario: Scenario, out_dir: str | os.PathLike[str] | None = N
     summary = summarize(scenario, out, status, error, wall_s, t_end_s, crash_reason, {"loop": loop_note}, log=data)
     code = summary["exit_code"]
     if write_report:
-        _write_report(out, summary, data, figures=figures)
+        _write_report(out, summary, data, figures=figures, early=early)
     if error and status == "failed":
         summary["traceback_hint"] = "see summary.json 'error'"
     return RunResult(out, summary, code, data)
@@ -412,20 +429,30 @@ def summarize(scenario: Scenario, out: Path, status: str, error: str, wall_s: fl
 
 
 def _write_report(out: Path, summary: dict[str, Any], log: dict[str, np.ndarray] | None = None, *,
-                  figures: bool = True, run_logs: dict[str, Any] | None = None) -> None:
+                  figures: bool = True, run_logs: dict[str, Any] | None = None, early: Any = None) -> None:
     """report.md (and, with ``figures``, its PNGs) from the run's log (read here only when not given).
 
     ``run_logs``: the MAVLink run's other logs already read (``offboard``, ``sim_truth``), for the report's
-    estimate-vs-truth section.
+    estimate-vs-truth section. ``early``: the run's ``EarlyFigureWorkers`` (bridge.report), which draw
+    the figures from ``log.f64`` when it was read whole (else they are ended and ``write_plots`` draws).
     """
     from .report import write_plots, write_report
 
     if log is None:
         log = load_run_log(out / LOG_FILE)
+    whole = isinstance(log, dict)
     log, every = report_view(log, out / LOG_FILE)
     if every > 1:
         summary = {**summary, "report_row_stride": every}
-    drawn = write_plots(log, out, [c for c in log if c not in standard_columns()]) if figures else []
+    tel = [c for c in log if c not in standard_columns()]
+    if not figures:
+        drawn = []
+    elif early is not None and whole:
+        drawn = early.draw(out / LOG_FILE, out, tel)
+    else:
+        if early is not None:
+            early.close()
+        drawn = write_plots(log, out, tel)
     write_report(out, summary, drawn, log=log, draw=figures, run_logs=run_logs)
 
 

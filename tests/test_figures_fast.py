@@ -1,5 +1,6 @@
-"""The figures' speed-ups change no pixel: ticks built only inside the view, and drawing children that
-collect no garbage, give the PNGs of the stock matplotlib settings byte for byte."""
+"""The figures' speed-ups change no pixel: ticks built only inside the view, drawing children that
+collect no garbage, and workers forked before the run give the PNGs of the stock settings byte for byte.
+One style rule saves drawing: a column's time axis is numbered once, at its bottom."""
 
 from __future__ import annotations
 
@@ -60,3 +61,121 @@ print([f.title for f in got], gc.isenabled())
                        text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "['False', 'False'] True", r.stdout
+
+
+def test_a_column_sharing_its_time_range_numbers_only_its_bottom_axis():
+    fig, ax = rp._new_figure(2, 2, "t")
+    for a in ax[:, 0]:
+        a.plot([0.0, 20.0], [0.0, 1.0])
+    ax[0, 1].plot([0.0, 20.0], [0.0, 1.0])
+    ax[1, 1].plot([0.0, 5.0], [0.0, 1.0])  # another x range: the panel above keeps its numbers
+    rp._bottom_time_labels_only(fig)
+    shown = [[a.xaxis.get_tick_params()["labelbottom"] if "labelbottom" in a.xaxis.get_tick_params() else True
+              for a in row] for row in ax]
+    assert shown == [[False, True], [True, True]]
+
+
+EARLY = """
+import os, sys, time
+from pathlib import Path
+import numpy as np
+sys.path.insert(0, "tests")
+import bridge.report as rp
+from bridge.logging import LOG_FILE, LogWriter
+from test_report import MOTOR_TEL, OUTER_TEL, synthetic_log
+out = Path(sys.argv[1])
+log = synthetic_log(n=600)
+with LogWriter(out / LOG_FILE, list(log)) as w:
+    w.write_rows(np.column_stack(list(log.values())))
+KEYS = ("fig06_position", "fig08_attitude", "fig10_motor_speed", "fig13_motor_speed_estimators")  # FIGURES order
+TEL = OUTER_TEL + MOTOR_TEL
+parent = os.getpid()
+"""
+
+
+def _early(tmp_path: Path, body: str) -> subprocess.CompletedProcess[str]:
+    """Run ``body`` after EARLY in a fresh process (no other thread there, so the workers may fork)."""
+    (tmp_path / "run").mkdir()
+    return subprocess.run([sys.executable, "-c", EARLY + body, str(tmp_path / "run")],
+                          cwd=Path(__file__).resolve().parents[1], capture_output=True, text=True, timeout=90)
+
+
+def test_workers_forked_before_the_run_draw_the_same_figures_and_bytes_as_write_plots(tmp_path):
+    r = _early(tmp_path, """
+early = rp.EarlyFigureWorkers.start(workers=2)
+assert early is not None and early.n == 2
+got = early.draw(out / LOG_FILE, out / "early", TEL, only=KEYS)
+ref = rp.write_plots(log, out / "here", TEL, only=KEYS, workers=1)
+assert got == ref and [f.key for f in got] == list(KEYS) and all(f.filename for f in got), got
+for f in got:
+    assert (out / "early" / f.filename).read_bytes() == (out / "here" / f.filename).read_bytes(), f.key
+assert early.pid == 0  # reaped
+print("ok")
+""")
+    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr
+
+
+def test_a_figure_that_fails_in_a_worker_is_named_in_its_result_and_the_others_are_drawn(tmp_path):
+    r = _early(tmp_path, """
+def boom(log, out, tel):
+    raise RuntimeError("no ink")
+rp.FIGURES = tuple((k, boom if k == "fig08_attitude" else fn) for k, fn in rp.FIGURES)
+early = rp.EarlyFigureWorkers.start(workers=2)
+got = {f.key: f for f in early.draw(out / LOG_FILE, out, TEL, only=KEYS)}
+assert got["fig08_attitude"].filename is None and "no ink" in got["fig08_attitude"].note
+assert all(got[k].filename for k in KEYS if k != "fig08_attitude")
+print("ok")
+""")
+    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr
+
+
+def test_the_figures_of_a_worker_that_died_are_drawn_by_the_parent(tmp_path):
+    r = _early(tmp_path, """
+fn13 = dict(rp.FIGURES)["fig13_motor_speed_estimators"]
+def dies_in_a_worker(log, out, tel):
+    if os.getpid() != parent:
+        os._exit(3)  # as if killed
+    return fn13(log, out, tel)
+rp.FIGURES = tuple((k, dies_in_a_worker if k == "fig13_motor_speed_estimators" else fn) for k, fn in rp.FIGURES)
+early = rp.EarlyFigureWorkers.start(workers=2)
+got = early.draw(out / LOG_FILE, out, TEL, only=KEYS)
+assert [f.key for f in got] == list(KEYS) and all(f.filename for f in got), got
+print("ok")
+""")
+    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr
+
+
+def _gone(pid: int, within_s: float = 10.0) -> bool:
+    """The process has ended (absent, or a zombie nobody has reaped yet)."""
+    import time
+
+    end = time.monotonic() + within_s
+    while time.monotonic() < end:
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                if f.read().rsplit(")", 1)[1].split()[0] in ("Z", "X"):
+                    return True
+        except (FileNotFoundError, ProcessLookupError):
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_workers_never_outlive_a_run_that_closes_them_or_dies(tmp_path):
+    r = _early(tmp_path, """
+early = rp.EarlyFigureWorkers.start(workers=2)
+time.sleep(0.2)
+pid = early.pid
+early.close()  # the run failed before its figures: nothing drawn, nothing left
+assert early.pid == 0 and not any((out).glob("*.png"))
+try:
+    os.kill(pid, 0)
+    raise SystemExit("worker still there")
+except ProcessLookupError:
+    pass
+late = rp.EarlyFigureWorkers.start(workers=2)
+print(late.pid, flush=True)
+os._exit(0)  # the parent dies without a word
+""")
+    assert r.returncode == 0, r.stderr
+    assert _gone(int(r.stdout.strip()))
