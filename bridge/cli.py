@@ -18,6 +18,7 @@ what was found and what was expected), 130 interrupted.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 from typing import Sequence
@@ -122,6 +123,22 @@ def _return_freed_memory_to_the_os() -> None:
         ctypes.CDLL("libc.so.6").mallopt(-3, 1 << 20)  # M_MMAP_THRESHOLD
     except (OSError, AttributeError):
         pass
+
+
+def entry() -> None:
+    """The ``quadlink`` program: ``main()``, then, after ``quadlink run``, out without the interpreter's
+    teardown. A run has closed every file and process it opened by then; the teardown of numba's and
+    matplotlib's modules would add ~0.2-0.3 s to every run for nothing. Other commands (a campaign's
+    Dask cluster, say) exit normally."""
+    code = main()
+    if sys.argv[1:2] != ["run"]:
+        raise SystemExit(code)
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except OSError:  # a closed pipe: nothing more can be said
+        pass
+    os._exit(code if isinstance(code, int) else 1)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -260,4 +277,4 @@ def _delegate(command: str, argv: list[str]) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()
