@@ -750,3 +750,18 @@ def test_good_frames_after_a_flood_still_decode() -> None:
     for pat in GARBAGE.values():
         c.receive_data((pat * 30_000)[:60_000] + bytes(300) + hb.pack(mav))
     assert [x.get_type() for x in c.events()] == ["HEARTBEAT"] * len(GARBAGE)
+
+
+def test_a_stream_message_that_cannot_be_packed_is_skipped_and_counted_not_fatal() -> None:
+    """A finite estimate beyond float32 (3e38 m/s rotated grows past it) cannot go into ODOMETRY's float
+    fields: the mock skips that message, counts it, and keeps serving the other streams."""
+    bench = AutopilotBench()
+    ap = bench.ap
+    for _ in range(5):
+        bench.step()
+    ap._odometry_values = lambda: (1e39,) * 13  # what struct.pack("<f") cannot hold
+    for ln in ap.links:
+        for s in ln.streams.values():
+            s.once = True
+    ap._emit_streams(bench.T)  # would raise OverflowError before
+    assert ap.statistics.streams_unpackable >= 1

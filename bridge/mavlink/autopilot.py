@@ -468,6 +468,7 @@ class AutopilotStatistics:
     arms: int = 0
     disarms: int = 0
     mixer_saturations: int = 0
+    streams_unpackable: int = 0  # stream messages not sent: a field beyond what its MAVLink type holds
 
     def as_dict(self) -> dict[str, int]:
         return {k: getattr(self, k) for k in self.__slots__}  # type: ignore[attr-defined]
@@ -1655,15 +1656,21 @@ class MockAutopilot:
                 elif not s.once:
                     continue
                 s.once = False
-                if fast is not None:
-                    if not fast(self, ln, t):
-                        continue
-                else:
-                    msgs = self._build(mid, t)
-                    if not msgs:
-                        continue
-                    for msg in msgs:
-                        ln.send(msg)
+                try:
+                    if fast is not None:
+                        if not fast(self, ln, t):
+                            continue
+                    else:
+                        msgs = self._build(mid, t)
+                        if not msgs:
+                            continue
+                        for msg in msgs:
+                            ln.send(msg)
+                except (MavlinkLocalError, OverflowError):
+                    # a value no MAVLink field can hold (a finite float beyond float32, from a hostile
+                    # simulator's numbers): this message is not sent, the autopilot flies on
+                    self.statistics.streams_unpackable += 1
+                    continue
                 if mid == _ID_ODOMETRY:
                     ln.recent_odometry.append(t)
                     if ln.lockstep_peer:
