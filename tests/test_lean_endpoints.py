@@ -14,19 +14,15 @@ Protocol rules stated here:
 
 from __future__ import annotations
 
-import argparse
 
 import numpy as np
 import pytest
 
 from bridge.mavlink import autopilot as apm
-from bridge.mavlink import autopilot_server as aps
 from bridge.mavlink import offboard as ofb
-from bridge.mavlink.autopilot import MockAutopilot, _ApiLink
+from bridge.mavlink.autopilot import _ApiLink
 from bridge.mavlink.core import MavlinkConnection, SigningConfig, SigningKey, mavlink2
-from bridge.mavlink.hil import HilConfig, HilSimulatorCore
-from bridge.mavlink.sim_server import TakeoffClockWind, _build_simulator
-from bridge.scenario import load_scenario
+from _sans_io_chain import simulator_and_autopilot
 
 m = mavlink2
 SCENARIO = "scenarios/ci_smoke.yaml"
@@ -37,19 +33,7 @@ def _chain(signing: SigningConfig | None = None):
     from controllers.outer_loop import make_outer_loop
     from controllers.reference import make_reference
 
-    sc = load_scenario(SCENARIO)
-    step = int(round(1e6 / sc.rates.controller_hz))
-    sim = _build_simulator(sc)
-    cores: list = []
-    sim.wind = TakeoffClockWind(sim.wind, lambda: cores[0].statistics.first_thrust_us if cores else None)
-    hil = HilSimulatorCore(sim, HilConfig.for_step(step))
-    cores.append(hil)
-    p = argparse.ArgumentParser()
-    aps.add_arguments(p)
-    a = p.parse_args(["--hil", "tcp://127.0.0.1:4560", "--scenario", SCENARIO, "--seed", str(sc.seed),
-                      "--wait-companion", "10", "--trusted-sysid", "1"])
-    cfg, nominal = aps._config_from_args(a)
-    ap = MockAutopilot(cfg, nominal, now_us=0, signing=signing)
+    sc, step, hil, ap = simulator_and_autopilot(SCENARIO, autopilot_args=["--trusted-sysid", "1"], signing=signing)
     c = sc.controller
     ctrl = make_outer_loop(c.name, sc.vehicle, c.outer, sc.rates.controller_hz)
     ocfg = ofb.OffboardConfig(interface="actuators", control_rate_hz=sc.rates.controller_hz,

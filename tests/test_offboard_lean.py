@@ -16,7 +16,6 @@ logs. Stated here:
 
 from __future__ import annotations
 
-import argparse
 import socket
 import struct
 import time
@@ -24,14 +23,11 @@ import time
 import numpy as np
 import pytest
 
-from bridge.mavlink import autopilot_server as aps
 from bridge.mavlink import offboard as ofb
 from bridge.mavlink import units
-from bridge.mavlink.autopilot import MockAutopilot
 from bridge.mavlink.core import MAVLink_esc_status_message, MavlinkConnection, MavlinkLocalError, crc_x25, mavlink2
-from bridge.mavlink.hil import HilConfig, HilSimulatorCore
-from bridge.mavlink.sim_server import TakeoffClockWind, _build_simulator
 from bridge.scenario import load_scenario
+from _sans_io_chain import simulator_and_autopilot
 from controllers.px4_mixer import Px4Mixer
 from controllers.types import ActuatorCommand
 from sim.frames import quat_to_euler, quat_to_rotation
@@ -58,18 +54,7 @@ def _companion(sc, lean: bool, log_path=None):
 def _fly(tmp_path, steps: int, on_datagram=None):
     """The mock run's three programs, sans IO, with a lean companion answering the autopilot and a generic
     shadow fed the same datagrams; every answer compared. ``on_datagram(k, data, lean, generic)`` first."""
-    sc = load_scenario(SCENARIO, ["duration_s=1.0"])
-    step = int(round(1e6 / sc.rates.controller_hz))
-    sim = _build_simulator(sc)
-    cores: list = []
-    sim.wind = TakeoffClockWind(sim.wind, lambda: cores[0].statistics.first_thrust_us if cores else None)
-    hil = HilSimulatorCore(sim, HilConfig.for_step(step))
-    cores.append(hil)
-    p = argparse.ArgumentParser()
-    aps.add_arguments(p)
-    cfg, nominal = aps._config_from_args(p.parse_args(["--hil", "tcp://127.0.0.1:4560", "--scenario", SCENARIO,
-                                                       "--seed", str(sc.seed), "--wait-companion", "10"]))
-    ap = MockAutopilot(cfg, nominal, now_us=0)
+    sc, step, hil, ap = simulator_and_autopilot(SCENARIO, ["duration_s=1.0"])
     lean, close_a = _companion(sc, True, tmp_path / "lean.f64")
     generic, close_b = _companion(sc, False, tmp_path / "generic.f64")
     hil.on_connect()
