@@ -31,3 +31,11 @@ def simulator_and_autopilot(scenario: str, overrides: Sequence[str] = (), autopi
                                                        "--seed", str(sc.seed), "--wait-companion", "10",
                                                        *autopilot_args]))
     return sc, step, hil, MockAutopilot(cfg, nominal, now_us=0, signing=signing)
+
+
+def fire_due_timers(cores: Sequence[Any], now_us: int) -> None:
+    """Each sans-IO core's timer that is due at host time ``now_us`` fires (what its program's loop does)."""
+    for core in cores:
+        t = core.get_timer()
+        if t is not None and t <= now_us:
+            core.handle_timer(now_us)

@@ -22,7 +22,7 @@ from bridge.mavlink import autopilot as apm
 from bridge.mavlink import offboard as ofb
 from bridge.mavlink.autopilot import _ApiLink
 from bridge.mavlink.core import MavlinkConnection, SigningConfig, SigningKey, mavlink2
-from _sans_io_chain import simulator_and_autopilot
+from _sans_io_chain import fire_due_timers, simulator_and_autopilot
 
 m = mavlink2
 SCENARIO = "scenarios/ci_smoke.yaml"
@@ -67,10 +67,7 @@ def _run(hil, ap, comp, steps: int, each=None):
                 break
             ap.receive_mavlink(out, now, 0)
             o = ap.data_to_send(0)
-        for core in (ap, comp):
-            t = core.get_timer()
-            if t is not None and t <= now:
-                core.handle_timer(now)
+        fire_due_timers((ap, comp), now)
         if comp.done:
             break
 

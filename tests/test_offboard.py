@@ -28,6 +28,7 @@ from bridge.mavlink.offboard import OffboardCompanion, OffboardConfig
 from controllers.px4_mixer import Px4Mixer
 from controllers.types import ActuatorCommand, FlatReference, FrameMeasurement
 from sim.params import VehicleParams
+from _sans_io_chain import fire_due_timers
 
 STEP_US = 4000
 U_FIXED = np.array([0.50, 0.46, 0.48, 0.52])  # reproducible through PX4's quad_x mixer
@@ -428,10 +429,7 @@ def _chain(steps_limit: int, overrides: list[str], interface: str = "actuators",
             out = comp.data_to_send()
             sent.append(out)
             ap.receive_mavlink(out, now, 0)
-        for core in (ap, comp):
-            t = core.get_timer()
-            if t is not None and t <= now:
-                core.handle_timer(now)
+        fire_due_timers((ap, comp), now)
         if comp.done:
             break
     return sc, sim, ap, comp, track, b"".join(sent)

@@ -27,7 +27,7 @@ from bridge.mavlink import offboard as ofb
 from bridge.mavlink import units
 from bridge.mavlink.core import MAVLink_esc_status_message, MavlinkConnection, MavlinkLocalError, crc_x25, mavlink2
 from bridge.scenario import load_scenario
-from _sans_io_chain import simulator_and_autopilot
+from _sans_io_chain import fire_due_timers, simulator_and_autopilot
 from controllers.px4_mixer import Px4Mixer
 from controllers.types import ActuatorCommand
 from sim.frames import quat_to_euler, quat_to_rotation
@@ -78,10 +78,7 @@ def _fly(tmp_path, steps: int, on_datagram=None):
             assert out == generic.data_to_send(), f"step {k}: the answers differ"
             ap.receive_mavlink(out, now, 0)
             o = ap.data_to_send(0)
-        for core in (ap, lean, generic):
-            t = core.get_timer()
-            if t is not None and t <= now:
-                core.handle_timer(now)
+        fire_due_timers((ap, lean, generic), now)
         assert lean.data_to_send() == generic.data_to_send()
         if lean.done:
             break

@@ -47,6 +47,7 @@ from bridge.mavlink.hil import HilConfig, HilSimulatorCore
 from bridge.mavlink.offboard import OffboardCompanion, OffboardConfig
 from bridge.mavlink.sim_server import serve_hil
 from bridge.mavlink.transport import TcpServer, exposure_warning, is_loopback, parse_endpoint
+from _sans_io_chain import fire_due_timers
 
 KEY = SigningKey(bytes(range(1, 33)))
 OTHER_KEY = SigningKey(bytes(range(101, 133)))
@@ -217,10 +218,7 @@ def _chain(signing_ap: SigningConfig | None, signing_comp: SigningConfig | None,
         for _ in range(3):
             comp.receive_data(ap.data_to_send(0), now)
             ap.receive_mavlink(comp.data_to_send(), now, 0)
-        for core in (ap, comp):
-            t = core.get_timer()
-            if t is not None and t <= now:
-                core.handle_timer(now)
+        fire_due_timers((ap, comp), now)
         if comp.done:
             break
     return sim, ap, comp
