@@ -11,24 +11,12 @@ cmd, tel)`` (``@kernel``) is ``controller.step(meas, ref, t_s)`` followed by
 (u, U, rotor_speed_ref_rad_s, saturated as 0/1), tel the telemetry in
 ``controller.telemetry_names()`` order.
 
-Bit-identical results need the operations the Python code actually runs,
-and three of them are not plain IEEE products and sums:
-
-- ``a @ b`` on numpy 2- to 4-vectors is OpenBLAS ``ddot``, whose short-vector
-  loop is a chain of fused multiply-adds from 0 (measured on this machine's
-  numpy/OpenBLAS, contiguous and strided: ``fma(a2, b2, fma(a1, b1, fma(a0, b0,
-  0)))``): ``_dot2/3/4`` do that with ``llvm.fma`` (compiled) or an exact
-  rational fma (plain Python before 3.13, which has ``math.fma``).
-- ``M @ x`` for the 4x4 mixing matrix (``U``) is OpenBLAS ``dgemv``, measured
-  as ``(m0 x0 + m2 x2) + (m1 x1 + m3 x3)`` per row (``U`` is output only: an
-  ulp there never feeds back).
-- ``math.hypot`` is CPython's own correctly rounded ``vector_norm``, not libm's
-  hypot (which differs in the last bit for ~0.5 % of inputs): ``_hypot`` ports
-  it, the 3.11 (Veltkamp-split) or the 3.12+ (fma) version as the interpreter has.
-
-Python's ``min``/``max`` (first argument kept unless the second is strictly
-smaller/larger), ``np.clip``, ``np.minimum``/``np.maximum`` are reproduced
-with their NaN behaviour (``_pmin``, ``_pmax``, ``_clip``).
+Bit-identical results need the operations the Python code actually runs:
+numpy's short dot products, CPython's hypot, Python's min/max and np.clip
+come from sim.exact_math (which says what each is), the mixer from
+controllers.px4_mixer_kernel, and ``M @ x`` for the 4x4 mixing matrix
+(``U``) is OpenBLAS ``dgemv``, measured as ``(m0 x0 + m2 x2) + (m1 x1 + m3
+x3)`` per row (``U`` is output only: an ulp there never feeds back).
 
 Bit-identical to the class on every step of closed-loop scenario flights and
 of random/saturating sequences, for every configuration
@@ -39,185 +27,30 @@ instead breaks even a 1e-12 tolerance on saturating inputs (branches flip).
 from __future__ import annotations
 
 import math
-import sys
-from fractions import Fraction
 
 import numpy as np
 
-from sim.jit import JIT_ENABLED, kernel, refresh_cache_on_change
+from sim.exact_math import clip as _clip
+from sim.exact_math import dot2 as _dot2
+from sim.exact_math import dot3 as _dot3
+from sim.exact_math import dot4 as _dot4
+from sim.exact_math import hypot as _hypot
+from sim.exact_math import pmax as _pmax
+from sim.exact_math import pmin as _pmin
+from sim.jit import kernel, refresh_cache_on_change
 
-# numba freezes the constants a kernel takes from other files; a change there must recompile it (sim.jit).
-refresh_cache_on_change(__file__, ("controllers/kernel_layout.py", "controllers/px4_pid.py", "controllers/px4_mixer.py"))
+# numba freezes the constants a kernel takes from other files, and keys its cache on this file only;
+# a change in one of those files must recompile it (sim.jit).
+refresh_cache_on_change(__file__, ("controllers/kernel_layout.py", "controllers/px4_pid.py", "controllers/px4_mixer.py",
+                                   "controllers/px4_mixer_kernel.py", "sim/exact_math.py"))
 
-from .kernel_layout import (M_EUL, M_POS, M_RATES, M_VEL, R_ACC, R_POS, R_VEL, R_YAW, R_YAW_RATE, cmd_omega_ref,
-                            cmd_saturated, cmd_size, cmd_u, cmd_U)
-from .px4_mixer import _LOW_CLIP, _YAW_MAX_OUTPUT, Px4Mixer
-from .px4_pid import G_PX4, Px4PidController
-
-# ----------------------------------------------------------------- fused multiply-add
-if JIT_ENABLED:
-    from llvmlite import ir as _ir
-    from numba.core import types as _nbtypes
-    from numba.extending import intrinsic as _intrinsic
-
-    @_intrinsic
-    def _llvm_fma(typingctx, a, b, c):
-        sig = _nbtypes.float64(_nbtypes.float64, _nbtypes.float64, _nbtypes.float64)
-
-        def codegen(context, builder, signature, args):
-            d = _ir.DoubleType()
-            fn = builder.module.declare_intrinsic("llvm.fma", [d, d, d])
-            return builder.call(fn, args)
-
-        return sig, codegen
-
-    @kernel
-    def _fma(a: float, b: float, c: float) -> float:
-        """a b + c rounded once (IEEE fused multiply-add)."""
-        return _llvm_fma(a, b, c)
-
-elif hasattr(math, "fma"):  # Python 3.13+
-    _fma = math.fma
-else:
-    def _fma(a: float, b: float, c: float) -> float:
-        """a b + c rounded once: exact rational arithmetic, one correctly rounded conversion."""
-        if math.isfinite(a) and math.isfinite(b) and math.isfinite(c):
-            return float(Fraction(a) * Fraction(b) + Fraction(c))
-        return a * b + c
-
-# CPython's math.hypot (Modules/mathmodule.c vector_norm): 3.10/3.11 square with a
-# Veltkamp split, 3.12+ with an fma.
-_HYPOT_FMA = sys.version_info >= (3, 12)
-_T27 = 134217729.0  # 2^27 + 1
-_DBL_MIN = 2.2250738585072014e-308
-
-
-@kernel
-def _hypot(a: float, b: float) -> float:
-    """math.hypot(a, b) exactly as CPython computes it."""
-    a = abs(a)
-    b = abs(b)
-    mx = b if b > a else a
-    if math.isinf(a) or math.isinf(b):
-        return math.inf
-    if a != a or b != b:
-        return math.nan
-    if mx == 0.0:
-        return mx
-    max_e = math.frexp(mx)[1]
-    csum = 1.0
-    frac1 = 0.0
-    frac2 = 0.0
-    frac3 = 0.0
-    if _HYPOT_FMA:
-        post = 1.0
-        if max_e < -1023:
-            a = a / _DBL_MIN
-            b = b / _DBL_MIN
-            mx = mx / _DBL_MIN
-            post = _DBL_MIN
-            max_e = math.frexp(mx)[1]
-        scale = math.ldexp(1.0, -max_e)
-        for k in range(2):
-            x = (a if k == 0 else b) * scale
-            ph = x * x
-            pl = _fma(x, x, -ph)
-            s = csum + ph
-            sl = (csum - s) + ph
-            csum = s
-            frac1 += pl
-            frac2 += sl
-        h = math.sqrt(csum - 1.0 + (frac1 + frac2))
-        ph = -h * h
-        pl = _fma(-h, h, -ph)
-        s = csum + ph
-        sl = (csum - s) + ph
-        csum = s
-        frac1 += pl
-        frac2 += sl
-        x = csum - 1.0 + (frac1 + frac2)
-        h += x / (2.0 * h)
-        return post * (h / scale)
-    if max_e >= -1023:
-        scale = math.ldexp(1.0, -max_e)
-        for k in range(2):
-            x = (a if k == 0 else b) * scale
-            t = x * _T27
-            hi = t - (t - x)
-            lo = x - hi
-            x = hi * hi
-            old = csum
-            csum += x
-            frac1 += (old - csum) + x
-            x = 2.0 * hi * lo
-            old = csum
-            csum += x
-            frac2 += (old - csum) + x
-            frac3 += lo * lo
-        h = math.sqrt(csum - 1.0 + (frac1 + frac2 + frac3))
-        x = h
-        t = x * _T27
-        hi = t - (t - x)
-        lo = x - hi
-        x = -hi * hi
-        old = csum
-        csum += x
-        frac1 += (old - csum) + x
-        x = -2.0 * hi * lo
-        old = csum
-        csum += x
-        frac2 += (old - csum) + x
-        x = -lo * lo
-        old = csum
-        csum += x
-        frac3 += (old - csum) + x
-        x = csum - 1.0 + (frac1 + frac2 + frac3)
-        return (h + x / (2.0 * h)) / scale
-    for k in range(2):
-        x = (a if k == 0 else b) / mx
-        x = x * x
-        old = csum
-        csum += x
-        frac1 += (old - csum) + x
-    return mx * math.sqrt(csum - 1.0 + frac1)
-
+from .kernel_layout import (M_EUL, M_POS, M_RATES, M_VEL, R_ACC, R_POS, R_VEL, R_YAW, R_YAW_RATE,  # noqa: E402
+                            cmd_omega_ref, cmd_saturated, cmd_size, cmd_u, cmd_U)
+from .px4_mixer_kernel import (SAT_PITCH_NEG, SAT_PITCH_POS, SAT_ROLL_NEG, SAT_ROLL_POS, SAT_YAW_NEG,  # noqa: E402
+                               SAT_YAW_POS, mix_with_status, mixer_table, runs_on_kernel)
+from .px4_pid import G_PX4, Px4PidController  # noqa: E402
 
 # ------------------------------------------------------------ small-vector helpers
-@kernel
-def _dot2(a0: float, a1: float, b0: float, b1: float) -> float:
-    return _fma(a1, b1, _fma(a0, b0, 0.0))
-
-
-@kernel
-def _dot3(a0: float, a1: float, a2: float, b0: float, b1: float, b2: float) -> float:
-    return _fma(a2, b2, _fma(a1, b1, _fma(a0, b0, 0.0)))
-
-
-@kernel
-def _dot4(a0: float, a1: float, a2: float, a3: float, b0: float, b1: float, b2: float, b3: float) -> float:
-    return _fma(a3, b3, _fma(a2, b2, _fma(a1, b1, _fma(a0, b0, 0.0))))
-
-
-@kernel
-def _pmin(a: float, b: float) -> float:
-    """Python's min(a, b)."""
-    return b if b < a else a
-
-
-@kernel
-def _pmax(a: float, b: float) -> float:
-    """Python's max(a, b)."""
-    return b if b > a else a
-
-
-@kernel
-def _clip(x: float, lo: float, hi: float) -> float:
-    """np.clip on a float (NaN stays NaN)."""
-    if x != x:
-        return x
-    x = x if x > lo else lo
-    return x if x < hi else hi
-
 
 @kernel
 def _cross(a0: float, a1: float, a2: float, b0: float, b1: float, b2: float) -> tuple[float, float, float]:
@@ -414,7 +247,7 @@ def pack_px4_pid(controller: Px4PidController) -> tuple[np.ndarray, np.ndarray]:
             raise NotImplementedError(f"{type(c).__name__} overrides Px4PidController.{name}: the kernel "
                                       "runs the base class's algorithm only")
     mix = c.mixer
-    if type(mix) is not Px4Mixer or type(mix).mix_with_status is not Px4Mixer.mix_with_status:
+    if not runs_on_kernel(mix):
         raise NotImplementedError(f"mixer {type(mix).__name__}: the kernel has Px4Mixer's algorithm only")
     n = c.n
     if mix.n != n or n != 4:
@@ -453,8 +286,7 @@ def pack_px4_pid(controller: Px4PidController) -> tuple[np.ndarray, np.ndarray]:
                    (_P_K_ATT, c._k_att), (_P_RATE_MAX, c._rate_max), (_P_KR_P, c._kr_p), (_P_KR_I, c._kr_i),
                    (_P_KR_D, c._kr_d), (_P_KR_FF, c._kr_ff), (_P_R_INT_LIM, c._r_int_lim)):
         P[off:off + 3] = v
-    for i in range(n):  # the columns the mixer's hot path uses
-        P[_P_TABLE + 4 * i:_P_TABLE + 4 * i + 4] = (mix._roll[i], mix._pitch[i], mix._yaw[i], mix._thr[i])
+    P[_P_TABLE:_P_TABLE + 4 * n] = mixer_table(mix)
     P[_p_mix_matrix(n):_p_mix_matrix(n) + 4 * n] = M.ravel()
 
     S = np.zeros(_s_size(n))
@@ -471,49 +303,6 @@ def make_px4_pid_arrays(controller: Px4PidController) -> tuple[np.ndarray, np.nd
     """(P, S, cmd, tel): packed arrays and output buffers of the right sizes."""
     P, S = pack_px4_pid(controller)
     return P, S, np.zeros(cmd_size(controller.n)), np.zeros(TELEMETRY_SIZE)
-
-
-# ------------------------------------------------------------------------- mixer
-@kernel
-def _desat_gain(P: np.ndarray, col: int, S: np.ndarray, n: int, lo: float, hi: float
-                ) -> tuple[float, bool, bool]:
-    """Px4Mixer._desaturation_gain over the mixer column col: (gain, motor_neg, motor_pos)."""
-    k_min = 0.0
-    k_max = 0.0
-    neg = False
-    pos = False
-    for i in range(n):
-        d = P[_P_TABLE + 4 * i + col]
-        if abs(d) < 1.1920929e-07:
-            continue
-        o = S[_S_OUT + i]
-        if o < lo:
-            k = (lo - o) / d
-            k_min = _pmin(k_min, k)
-            k_max = _pmax(k_max, k)
-            neg = True
-        if o > hi:
-            k = (hi - o) / d
-            k_min = _pmin(k_min, k)
-            k_max = _pmax(k_max, k)
-            pos = True
-    return k_min + k_max, neg, pos
-
-
-@kernel
-def _minimize_saturation(P: np.ndarray, col: int, S: np.ndarray, n: int, lo: float, hi: float,
-                         reduce_only: bool) -> tuple[bool, bool]:
-    """Px4Mixer._minimize_saturation on S's output scratch: (motor_neg, motor_pos) raised."""
-    k1, neg, pos = _desat_gain(P, col, S, n, lo, hi)
-    if reduce_only and k1 > 0.0:
-        return neg, pos
-    for i in range(n):
-        S[_S_OUT + i] += k1 * P[_P_TABLE + 4 * i + col]
-    k2, neg2, pos2 = _desat_gain(P, col, S, n, lo, hi)
-    k2 = 0.5 * k2
-    for i in range(n):
-        S[_S_OUT + i] += k2 * P[_P_TABLE + 4 * i + col]
-    return neg or neg2, pos or pos2
 
 
 # -------------------------------------------------------------------------- step
@@ -705,74 +494,31 @@ def px4_pid_step(P: np.ndarray, S: np.ndarray, meas: np.ndarray, ref: np.ndarray
     roll = tau0
     pitch = -tau1
     yawc = -tau2
-    r_ = -1.0 if roll < -1.0 else (1.0 if roll > 1.0 else roll)
-    p_ = -1.0 if pitch < -1.0 else (1.0 if pitch > 1.0 else pitch)
-    y_ = -1.0 if yawc < -1.0 else (1.0 if yawc > 1.0 else yawc)
-    th_ = 0.0 if thrust < 0.0 else (1.0 if thrust > 1.0 else thrust)
-    lin = _S_OUT + n
-    for i in range(n):
-        o = _P_TABLE + 4 * i
-        S[_S_OUT + i] = r_ * P[o] + p_ * P[o + 1] + th_ * P[o + 3]
-        S[lin + i] = S[_S_OUT + i] + y_ * P[o + 2]
-    motor_neg = False
-    motor_pos = False
-    ng, ps = _minimize_saturation(P, 3, S, n, 0.0, 1.0, True)
-    motor_neg, motor_pos = motor_neg or ng, motor_pos or ps
-    ng, ps = _minimize_saturation(P, 0, S, n, 0.0, 1.0, False)
-    motor_neg, motor_pos = motor_neg or ng, motor_pos or ps
-    ng, ps = _minimize_saturation(P, 1, S, n, 0.0, 1.0, False)
-    motor_neg, motor_pos = motor_neg or ng, motor_pos or ps
-    for i in range(n):
-        S[_S_OUT + i] += y_ * P[_P_TABLE + 4 * i + 2]
-    ng, ps = _minimize_saturation(P, 2, S, n, 0.0, _YAW_MAX_OUTPUT, False)
-    motor_neg, motor_pos = motor_neg or ng, motor_pos or ps
-    ng, ps = _minimize_saturation(P, 3, S, n, 0.0, 1.0, True)
-    motor_neg, motor_pos = motor_neg or ng, motor_pos or ps
-    roll_pos = roll_neg = pitch_pos = pitch_neg = yaw_pos = yaw_neg = thrust_pos = False
-    f = P[_P_TMF]
+    o_u = cmd_u(n)
+    st = mix_with_status(P[_P_TABLE:_P_TABLE + 4 * n], n, P[_P_TMF], S[_S_OUT:_S_OUT + 2 * n],
+                         cmd[o_u:o_u + n], roll, pitch, yawc, thrust)
     o_om = cmd_omega_ref(n)
     o_sat = cmd_saturated(n)
     mot_a = P[_P_MOT_A]
     mot_b = P[_P_MOT_B]
     for i in range(n):
-        o = _P_TABLE + 4 * i
         out = S[_S_OUT + i]
-        linear = S[lin + i]
+        linear = S[_S_OUT + n + i]
         changed = abs(out - linear) > 1e-12 or not (0.0 <= linear <= 1.0)
-        if f > 0.0:  # thrust_to_output
-            a = (1.0 - f) / (2.0 * f)
-            u = -a + math.sqrt(a * a + (out / f if out > 0.0 else 0.0))
-        else:
-            u = out
-        u = 0.0 if u < 0.0 else (1.0 if u > 1.0 else u)
-        cmd[cmd_u(n) + i] = u
-        if u < _LOW_CLIP:
-            if P[o] > 0.0:
-                roll_neg = True
-            elif P[o] < 0.0:
-                roll_pos = True
-            if P[o + 1] > 0.0:
-                pitch_neg = True
-            elif P[o + 1] < 0.0:
-                pitch_pos = True
-            thrust_pos = True
-            if P[o + 2] > 0.0:
-                yaw_neg = True
-            elif P[o + 2] < 0.0:
-                yaw_pos = True
         cmd[o_sat + i] = 1.0 if changed else 0.0
         # steady_rotor_speed_rad_s(u, nominal)
-        V = _pmax(u, 0.0) * P[_P_V_BAT]
+        V = _pmax(cmd[o_u + i], 0.0) * P[_P_V_BAT]
         if mot_a > 0.0:
             cmd[o_om + i] = (-mot_b + math.sqrt(mot_b * mot_b + 4.0 * mot_a * V)) / (2.0 * mot_a)
         else:
             cmd[o_om + i] = V / mot_b
-    S[_S_SAT_POS] = 1.0 if roll_pos else 0.0
-    S[_S_SAT_POS + 1] = 1.0 if pitch_neg else 0.0
-    S[_S_SAT_POS + 2] = 1.0 if yaw_neg else 0.0
-    S[_S_SAT_NEG] = 1.0 if roll_neg else 0.0
-    S[_S_SAT_NEG + 1] = 1.0 if pitch_pos else 0.0
-    S[_S_SAT_NEG + 2] = 1.0 if yaw_pos else 0.0
+    # the rate controller's integrator freeze flags (Px4PidController._sat_pos/_sat_neg, FLU)
+    S[_S_SAT_POS] = 1.0 if st & SAT_ROLL_POS else 0.0
+    S[_S_SAT_POS + 1] = 1.0 if st & SAT_PITCH_NEG else 0.0
+    S[_S_SAT_POS + 2] = 1.0 if st & SAT_YAW_NEG else 0.0
+    S[_S_SAT_NEG] = 1.0 if st & SAT_ROLL_NEG else 0.0
+    S[_S_SAT_NEG + 1] = 1.0 if st & SAT_PITCH_POS else 0.0
+    S[_S_SAT_NEG + 2] = 1.0 if st & SAT_YAW_POS else 0.0
     # U = M @ (omega * omega): numpy's dgemv sums each 4-row as (m0 x0 + m2 x2) + (m1 x1 + m3 x3)
     mm = _P_TABLE + 4 * n
     o_U = cmd_U(n)
@@ -811,9 +557,4 @@ def px4_pid_step(P: np.ndarray, S: np.ndarray, meas: np.ndarray, ref: np.ndarray
     for i in range(3):
         tel[23 + i] = S[_S_VEL_INT + i]
         tel[26 + i] = S[_S_RATE_INT + i]
-    bits = (motor_pos, motor_neg, roll_pos, roll_neg, pitch_pos, pitch_neg, yaw_pos, yaw_neg, thrust_pos)
-    v = 1
-    for k in range(9):
-        if bits[k]:
-            v |= 1 << (k + 1)
-    tel[29] = float(v)
+    tel[29] = float(st)  # PX4's saturation_status value

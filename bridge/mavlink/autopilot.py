@@ -43,7 +43,7 @@ dropped undecoded), the estimator works on floats, the parameters the
 commander reads every step are derived once per change (``_CommanderLimits``),
 the per-step and 30-100 Hz streams are packed straight into their wire layout
 (``_FAST_STREAMS``), and the offboard actuator path's PX4 mixer runs compiled
-(``_px4_mix4``, loaded by ``warm_up_compiled_baseline``). Every one of them
+(``controllers.px4_mixer_kernel``, loaded by ``warm_up_compiled_baseline``). Every one of them
 computes the floats and bytes of the formulation it replaces (numpy's matrix
 products are kept where they round their own way); tests/test_autopilot_lean.py
 and tests/test_lean_endpoints.py compare them.
@@ -1970,15 +1970,15 @@ _K_SAT_POS, _K_SAT_NEG, _K_LP_D1, _K_LP_D2 = 17, 20, 23, 26
 # autopilot program does at start-up: loading numba and the kernel takes ~0.4 s, compiling it much longer,
 # which must not stall a lockstep step). None: the class's own step (bit-identical, ~100x slower).
 _KERNEL: Any = None
-# ... and the offboard actuator path's mixer (_px4_mix4 compiled), loaded with it. None: Px4Mixer's own.
-_MIX4: Any = None
+# ... and the offboard actuator path's mixer (controllers.px4_mixer_kernel), loaded with it. None: Px4Mixer's own.
+_MIXER_KERNEL: Any = None
 from controllers import kernel_layout as _KL  # noqa: E402
 
 
 def warm_up_compiled_baseline() -> bool:
     """Load (compile if needed) the PX4-style baseline's kernel and fly it from now on; False when the JIT
     is off or the kernel is not available (the class's step then flies, with the same results)."""
-    global _KERNEL, _MIX4
+    global _KERNEL, _MIXER_KERNEL
     if _KERNEL is not None:
         return True
     try:
@@ -1990,13 +1990,12 @@ def warm_up_compiled_baseline() -> bool:
         pid = _make_pid(VehicleParams(), ParamStore(), "speed_loop", 1000.0)
         P, S, cmd_a, tel = K.make_px4_pid_arrays(pid)
         K.px4_pid_step(P, S, np.zeros(_KL.MEAS_SIZE + pid.n), np.zeros(_KL.REF_SIZE), 0.0, cmd_a, tel)
-        import numba
+        from controllers import px4_mixer_kernel as MK
 
-        mix4 = numba.njit(cache=True)(_px4_mix4)
-        mix4(_mix4_columns(_make_mixer("quad_x")), 0.0, 0.0, 0.0, 0.5)
+        MK.mix4(MK.mix4_arrays(_make_mixer("quad_x")), 0.0, 0.0, 0.0, 0.5)
     except Exception:  # noqa: BLE001 - no numba, a kernel that does not build: the class flies
         return False
-    _KERNEL, _MIX4 = K, mix4
+    _KERNEL, _MIXER_KERNEL = K, MK
     return True
 
 
@@ -2098,7 +2097,7 @@ class _FlightControl:
         self._rate_t_prev: float | None = None
         self._meas = FrameMeasurement()
         self._ref = FlatReference()
-        self._mix_k: tuple | None = None  # (the mixer, its columns for _MIX4, its mix method): _mix_actuator
+        self._mix_k: tuple | None = None  # (the mixer, its columns for _MIXER_KERNEL, its mix method): _mix_actuator
         self._pid_finite = False  # healthy() found the baseline's memories finite and nothing has stepped it since
         params.on_change(self._param_changed)
 
@@ -2285,16 +2284,17 @@ class _FlightControl:
         return self._position_step(ref, t_s)
 
     def _mix_actuator(self, controls: tuple[float, float, float, float]) -> tuple[Any, bool]:
-        """``_mix(self.mixer(), controls)``: on the compiled mixer (_MIX4, bit for bit Px4Mixer's outputs)
+        """``_mix(self.mixer(), controls)``: on the compiled mixer (_MIXER_KERNEL, bit for bit Px4Mixer's outputs)
         when it is loaded and the mixer is Px4Mixer's own for four motors, the outputs then as four floats."""
         mixer = self.mixer()
         mk = self._mix_k
         if mk is None or mk[0] is not mixer or type(mixer).mix_with_status is not mk[2]:
-            mk = self._mix_k = (mixer, _mix4_columns(mixer), type(mixer).mix_with_status)
+            mk = self._mix_k = (mixer, None if _MIXER_KERNEL is None else _MIXER_KERNEL.mix4_arrays(mixer),
+                                type(mixer).mix_with_status)
         M = mk[1]
-        if M is None or _MIX4 is None:
+        if M is None:
             return _mix(mixer, controls)
-        u0, u1, u2, u3, d = _MIX4(M, *controls)
+        u0, u1, u2, u3, d = _MIXER_KERNEL.mix4(M, *controls)
         u = (u0, u1, u2, u3)
         # desaturated: the output differs from the plain linear mix (beyond float rounding). d is that
         # difference with the kernel's own sum; numpy's table @ controls rounds its own way, a few ulps
@@ -2323,92 +2323,6 @@ def _mix(mixer: Any, controls: tuple[float, float, float, float]) -> tuple[np.nd
     # desaturated: the output differs from the plain linear mix (beyond float rounding)
     linear = mixer.table @ np.asarray(controls, dtype=float)
     return u, bool(np.abs(u - linear).max() > 1e-9)
-
-
-def _mix4_columns(mixer: Any) -> np.ndarray | None:
-    """_MIX4's M for ``mixer``: its roll, pitch, yaw, thrust columns (4 each), THR_MDL_FAC, the yaw stage's
-    top, 4 of scratch; None when the kernel does not run this mixer (another class, not 4 motors, or a
-    mix_with_status that is not Px4Mixer's own: wrapped, replaced)."""
-    from controllers.px4_mixer import _YAW_MAX_OUTPUT, Px4Mixer
-
-    fn = type(mixer).mix_with_status
-    if (type(mixer) is not Px4Mixer or mixer.n != 4 or getattr(fn, "__module__", None) != "controllers.px4_mixer"
-            or getattr(fn, "__qualname__", None) != "Px4Mixer.mix_with_status"):
-        return None
-    return np.array([*mixer._roll, *mixer._pitch, *mixer._yaw, *mixer._thr, mixer.thrust_model_factor,
-                     _YAW_MAX_OUTPUT, 0.0, 0.0, 0.0, 0.0])
-
-
-def _px4_mix4(M: np.ndarray, roll: float, pitch: float, yaw: float, thrust: float
-              ) -> tuple[float, float, float, float, float]:
-    """controllers.px4_mixer.Px4Mixer.mix_with_status's outputs for four motors (PX4 v1.13, airmode
-    disabled), the same operations in the same order, and the largest difference between them and
-    the linear mix of the inputs as given; compiled by warm_up_compiled_baseline (_MIX4). M:
-    _mix4_columns. Python's min/max kept as written (first argument unless the second is strictly
-    smaller/larger)."""
-    r0, p0, y0, t0 = roll, pitch, yaw, thrust
-    roll = -1.0 if roll < -1.0 else (1.0 if roll > 1.0 else roll)
-    pitch = -1.0 if pitch < -1.0 else (1.0 if pitch > 1.0 else pitch)
-    yaw = -1.0 if yaw < -1.0 else (1.0 if yaw > 1.0 else yaw)
-    thrust = 0.0 if thrust < 0.0 else (1.0 if thrust > 1.0 else thrust)
-    o = 18  # scratch: the outputs
-    for i in range(4):
-        M[o + i] = roll * M[i] + pitch * M[4 + i] + thrust * M[12 + i]
-    # mix_airmode_disabled: thrust (reduce only), roll, pitch; mix_yaw: add yaw, yaw against [0, 1.15],
-    # thrust (reduce only): _minimize_saturation's two passes each
-    for stage in range(5):
-        if stage == 0:
-            col, hi, reduce_only = 12, 1.0, True
-        elif stage == 1:
-            col, hi, reduce_only = 0, 1.0, False
-        elif stage == 2:
-            col, hi, reduce_only = 4, 1.0, False
-        elif stage == 3:
-            for i in range(4):
-                M[o + i] += yaw * M[8 + i]
-            col, hi, reduce_only = 8, M[17], False
-        else:
-            col, hi, reduce_only = 12, 1.0, True
-        for second in range(2):
-            k_min = 0.0
-            k_max = 0.0
-            for i in range(4):  # _desaturation_gain against [0, hi]
-                d = M[col + i]
-                if abs(d) < 1.1920929e-07:
-                    continue
-                out = M[o + i]
-                if out < 0.0:
-                    k = (0.0 - out) / d
-                    k_min = k if k < k_min else k_min
-                    k_max = k if k > k_max else k_max
-                if out > hi:
-                    k = (hi - out) / d
-                    k_min = k if k < k_min else k_min
-                    k_max = k if k > k_max else k_max
-            g = k_min + k_max
-            if second == 0:
-                if reduce_only and g > 0.0:
-                    break
-            else:
-                g = 0.5 * g
-            for i in range(4):
-                M[o + i] += g * M[col + i]
-    f = M[16]
-    a = (1.0 - f) / (2.0 * f) if f > 0.0 else 0.0
-    res = [0.0, 0.0, 0.0, 0.0]
-    dmax = 0.0
-    for i in range(4):
-        out = M[o + i]
-        if f > 0.0:  # thrust_to_output
-            u = -a + math.sqrt(a * a + (out / f if out > 0.0 else 0.0))
-        else:
-            u = out
-        u = 0.0 if u < 0.0 else (1.0 if u > 1.0 else u)
-        res[i] = u
-        e = abs(u - (r0 * M[i] + p0 * M[4 + i] + y0 * M[8 + i] + t0 * M[12 + i]))
-        if not e <= dmax:  # (NaN carries)
-            dmax = e
-    return res[0], res[1], res[2], res[3], dmax
 
 
 _PID_PARAMS = {

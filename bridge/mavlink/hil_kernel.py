@@ -32,12 +32,12 @@ from . import units
 from .wire_kernel import HEADER_LEN, crc_ok, get_f32, get_uint, put_f32, put_frame, put_uint
 
 if JIT_ENABLED:
-    from controllers.px4_pid_kernel import _hypot
+    from sim.exact_math import hypot as _hypot
     from sim import plant_kernel as PK
     from sim.motor import M_CURRENT, M_SPEED, M_VOLTAGE
     from sim.sensors_kernel import O_N_GPS, O_N_IMU, _wrap_deg
 
-    refresh_cache_on_change(__file__, ("controllers/px4_pid_kernel.py", "sim/plant_kernel.py", "sim/motor.py",
+    refresh_cache_on_change(__file__, ("sim/exact_math.py", "sim/plant_kernel.py", "sim/motor.py",
                                        "sim/sensors_kernel.py", "sim/sensors.py", "bridge/mavlink/units.py",
                                        "bridge/mavlink/wire_kernel.py"))
     # units.saturate_int itself, compiled (numba's round of a float is Python's: ties to even)
