@@ -37,7 +37,7 @@ import contextlib
 import io
 import math
 import os
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -95,11 +95,6 @@ def _import_matplotlib() -> None:
     """Import what figures need, before forking workers, so that each does not import it again."""
     from matplotlib.backends import backend_agg  # noqa: F401
     import mpl_toolkits.mplot3d  # noqa: F401
-    from matplotlib.mathtext import MathTextParser
-
-    # The mathtext grammar is built once per process (~0.15 s of pyparsing): build it here, before
-    # the fork, so that the drawing children inherit it instead of each building its own.
-    MathTextParser("agg").parse(r"$e_{x 1}\,\xi_2$", dpi=DPI)
 
 MAX_POINTS = 2000  # per series; >= 2 points per pixel column of a 4-inch panel at 90 dpi
 DPI = 90
@@ -108,7 +103,11 @@ MEAS = {"color": "black", "linewidth": 1.0}
 REF = {"color": "red", "linestyle": "-.", "linewidth": 1.0}
 AXES = ("x", "y", "z")
 ATT = ("phi", "theta", "psi")
-ATT_TEX = {"phi": r"\phi", "theta": r"\theta", "psi": r"\psi"}
+ATT_SYM = {"phi": "φ", "theta": "θ", "psi": "ψ"}
+# Labels are plain Unicode text (DejaVu Sans has the Greek letters, the subscript digits and the minus),
+# not mathtext: parsing a "$...$" label costs ~3 ms of pyparsing, ~15 % of the figures' CPU.
+SUB = str.maketrans("0123456789", "₀₁₂₃₄₅₆₇₈₉")
+MINUS = "\u2212"
 
 
 @dataclass(frozen=True)
@@ -172,17 +171,69 @@ def _finish(ax: Any, ylabel: str, legend: bool = False) -> None:
 
 
 def _new_figure(rows: int, cols: int, title: str, width: float | None = None) -> tuple[Figure, np.ndarray]:
+    """A figure of rows x cols panels titled ``title``: one laid out ahead (``_prebuild_steps``) if there is one."""
+    size = (width or 4.2 * cols, 2.9 * rows + 0.5)
+    pool = _PREBUILT.get((rows, cols, size))
+    fig, axes = pool.pop(0) if pool else _layout(rows, cols, size)
+    fig.suptitle(title)
+    return fig, axes
+
+
+# Figures laid out ahead of time by an early worker while it waits for the run's log (EarlyFigureWorkers):
+# (rows, cols, size) -> [(figure, axes)], each with its panels' ticks made (_prebuild_steps). Empty elsewhere.
+_PREBUILT: dict[tuple[int, int, tuple[float, float]], list[tuple[Any, np.ndarray]]] = {}
+# The panels' major ticks made ahead, (x, y): the paper run's panels draw 5 and 3-7. A tick is ~0.5 ms
+# (three lines, two texts), a panel ~3 ms: a quarter of the figures' CPU, moved before the log is there.
+PREBUILD_TICKS = (5, 7)
+# What the figures of a paper run need (FIGURES): the 2 x 4 motor figures first (the dearest, which each
+# worker starts with), then the 2 x 3 ones; every worker gets its own copy of each.
+PREBUILD_SHAPES = ((2, 4), (2, 4), (2, 3), (2, 3), (2, 3), (2, 3), (1, 3))
+
+
+def _prebuild_steps(shapes: Sequence[tuple[int, int]] = PREBUILD_SHAPES) -> Iterator[None]:
+    """Lay out the figures of ``shapes`` into ``_PREBUILT``, a step (~3-5 ms: a panel, or its ticks) per item.
+
+    A prebuilt figure draws the same PNG bytes as a fresh one (tests/test_figures_fast.py): it is the
+    state of ``_layout`` with some ticks made earlier than the axis would make them, from the same
+    properties (the axis copies its first tick into each new one, and later tick settings reach all).
+    """
+    for rows, cols in shapes:
+        size = (4.2 * cols, 2.9 * rows + 0.5)
+        made: list[tuple[Figure, np.ndarray]] = []
+        yield from _layout_steps(rows, cols, size, made)
+        _PREBUILT.setdefault((rows, cols, size), []).append(made[0])
+        for a in made[0][1].flat:
+            a.xaxis.get_major_ticks(PREBUILD_TICKS[0])
+            a.yaxis.get_major_ticks(PREBUILD_TICKS[1])
+            yield None
+
+
+def _layout(rows: int, cols: int, size: tuple[float, float]) -> tuple[Figure, np.ndarray]:
+    """The untitled figure of ``_new_figure``: panels, their tick locators and the fixed margins."""
+    made: list[tuple[Figure, np.ndarray]] = []
+    for _ in _layout_steps(rows, cols, size, made):
+        pass
+    return made[0]
+
+
+def _layout_steps(rows: int, cols: int, size: tuple[float, float],
+                  made: list[tuple[Figure, np.ndarray]]) -> Iterator[None]:
+    """``_layout`` a panel a step (what ``Figure.subplots`` does, unshared), appended to ``made`` at the end."""
+    fig = _canvas(size)
+    grid = fig.add_gridspec(rows, cols)
+    axes = np.empty((rows, cols), dtype=object)
+    for r in range(rows):
+        for c in range(cols):
+            a = fig.add_subplot(grid[r, c])
+            a.xaxis.set_major_locator(_in_view_locator())
+            a.yaxis.set_major_locator(_in_view_locator())
+            axes[r, c] = a
+            yield None
     # Fixed margins, not constrained layout: the layout solver cost ~40 % of the drawing time.
-    fig = _canvas((width or 4.2 * cols, 2.9 * rows + 0.5))
-    axes = np.atleast_2d(fig.subplots(rows, cols, squeeze=False))
-    for a in axes.flat:
-        a.xaxis.set_major_locator(_in_view_locator())
-        a.yaxis.set_major_locator(_in_view_locator())
     top = 1.0 - 0.55 / (2.9 * rows + 0.5)
     fig.subplots_adjust(left=0.08 if cols > 1 else 0.1, right=0.98, bottom=0.55 / (2.9 * rows + 0.5) + 0.04,
                         top=top - 0.02, wspace=0.38, hspace=0.42)
-    fig.suptitle(title)
-    return fig, axes
+    made.append((fig, axes))
 
 
 def _bottom_time_labels_only(fig: Figure) -> None:
@@ -249,21 +300,21 @@ def _fig04_wind(log: Mapping[str, np.ndarray], out: Path, tel: Sequence[str]) ->
     has_v = _has(log, "wind_vx_m_s", "wind_vy_m_s", "wind_vz_m_s")
     fig, ax = _new_figure(1, 3 if has_v else 2, title)
     a = ax[0]
-    _plot(a[0], t, _arr(log, "wind_Fx_N"), {"color": "red"}, "$F_x$")
-    _plot(a[0], t, _arr(log, "wind_Fy_N"), {"color": "blue"}, "$F_y$")
+    _plot(a[0], t, _arr(log, "wind_Fx_N"), {"color": "red"}, "Fx")
+    _plot(a[0], t, _arr(log, "wind_Fy_N"), {"color": "blue"}, "Fy")
     if _has(log, "wind_Fz_N"):
-        _plot(a[0], t, _arr(log, "wind_Fz_N"), {"color": "gray", "linestyle": ":"}, "$F_z$")
+        _plot(a[0], t, _arr(log, "wind_Fz_N"), {"color": "gray", "linestyle": ":"}, "Fz")
     _finish(a[0], "force [N] (world)", legend=True)
     a[0].set_title("(a) external forces")
-    for col, color, lab in (("wind_Tx_N_m", "red", r"$T_\phi$"), ("wind_Ty_N_m", "blue", r"$T_\theta$"),
-                            ("wind_Tz_N_m", "green", r"$T_\psi$")):
+    for col, color, lab in (("wind_Tx_N_m", "red", "Tφ"), ("wind_Ty_N_m", "blue", "Tθ"),
+                            ("wind_Tz_N_m", "green", "Tψ")):
         if _has(log, col):
             _plot(a[1], t, _arr(log, col), {"color": color}, lab)
     _finish(a[1], "torque [N m] (body)", legend=True)
     a[1].set_title("(b) external torques")
     if has_v:
-        for col, color, lab in (("wind_vx_m_s", "red", "$v_{w,x}$"), ("wind_vy_m_s", "blue", "$v_{w,y}$"),
-                                ("wind_vz_m_s", "green", "$v_{w,z}$")):
+        for col, color, lab in (("wind_vx_m_s", "red", "vw,x"), ("wind_vy_m_s", "blue", "vw,y"),
+                                ("wind_vz_m_s", "green", "vw,z")):
             _plot(a[2], t, _arr(log, col), {"color": color}, lab)
         _finish(a[2], "wind velocity [m/s]", legend=True)
         a[2].set_title("(c) wind velocity")
@@ -302,15 +353,15 @@ def _position_figure(log: Mapping[str, np.ndarray], out: Path, key: str, title: 
     fig, ax = _new_figure(2, 3, title)
     for j, a in enumerate(AXES):
         p, r = _arr(log, f"{a}_m"), _arr(log, f"{a}_ref_m")
-        _plot(ax[0, j], t, p, MEAS, f"${a}_1$")
-        _plot(ax[0, j], t, r, REF, f"${a}_{{1,ref}}$")
+        _plot(ax[0, j], t, p, MEAS, f"{a}₁")
+        _plot(ax[0, j], t, r, REF, f"{a}₁,ref")
         _finish(ax[0, j], f"{a} [m]", legend=True)
         e = _arr(log, f"e{a}_m") if _has(log, f"e{a}_m") else p - r
         _plot(ax[1, j], t, e, MEAS)
-        _finish(ax[1, j], f"$e_{a}$ [m]")
+        _finish(ax[1, j], f"e{a} [m]")
         if panel_titles:
             ax[0, j].set_title(f"({'abc'[j]}) position {a}")
-            ax[1, j].set_title(f"({'def'[j]}) $e_{a} = {a}_1 - {a}_{{1,ref}}$")
+            ax[1, j].set_title(f"({'def'[j]}) e{a} = {a}₁ {MINUS} {a}₁,ref")
     return FigureResult(key, title, _save(fig, out, key))
 
 
@@ -335,16 +386,16 @@ def _fig07_velocity(log: Mapping[str, np.ndarray], out: Path, tel: Sequence[str]
     fig, ax = _new_figure(2, 3, title)
     for j, a in enumerate(AXES):
         v = _arr(log, f"v{a}_m_s")
-        _plot(ax[0, j], t, v, MEAS, f"${a}_2$")
+        _plot(ax[0, j], t, v, MEAS, f"{a}₂")
         if _has(log, f"v{a}_ref_m_s"):
-            _plot(ax[0, j], t, _arr(log, f"v{a}_ref_m_s"), REF, f"${a}_{{2,ref}}$")
-        _finish(ax[0, j], f"$v_{a}$ [m/s]", legend=True)
+            _plot(ax[0, j], t, _arr(log, f"v{a}_ref_m_s"), REF, f"{a}₂,ref")
+        _finish(ax[0, j], f"v{a} [m/s]", legend=True)
         if mode == "e2":
             _plot(ax[1, j], t, _arr(log, e2[j]), MEAS)  # type: ignore[arg-type]
-            _finish(ax[1, j], f"$e_{{{a}2}} = {a}_2 - {a}_{{2,d}}$ [m/s]")
+            _finish(ax[1, j], f"e{a}₂ = {a}₂ {MINUS} {a}₂,d [m/s]")
         elif mode == "vref":
             _plot(ax[1, j], t, v - _arr(log, f"v{a}_ref_m_s"), MEAS)
-            _finish(ax[1, j], f"$v_{a} - v_{{{a},ref}}$ [m/s]")
+            _finish(ax[1, j], f"v{a} {MINUS} v{a},ref [m/s]")
         else:
             ax[1, j].set_axis_off()
     return FigureResult(key, title, _save(fig, out, key), note)
@@ -363,17 +414,17 @@ def _fig08_attitude(log: Mapping[str, np.ndarray], out: Path, tel: Sequence[str]
     fig, ax = _new_figure(2, 3, title)
     for j, c in enumerate(ATT):
         a = _arr(log, f"{c}_rad")
-        s = ATT_TEX[c]
-        _plot(ax[0, j], t, np.degrees(a), MEAS, f"${s}_1$")
+        s = ATT_SYM[c]
+        _plot(ax[0, j], t, np.degrees(a), MEAS, f"{s}₁")
         if _has(log, refs[c]):
             d = _arr(log, refs[c])
-            _plot(ax[0, j], t, np.degrees(d), REF, f"${s}_{{1,{'ref' if c == 'psi' else 'd'}}}$")
+            _plot(ax[0, j], t, np.degrees(d), REF, f"{s}₁,{'ref' if c == 'psi' else 'd'}")
             if c == "psi":  # equations.md section 5: e_psi1 = psi - psi_ref (wrapped)
                 _plot(ax[1, j], t, _wrap(a - d), MEAS)
-                _finish(ax[1, j], rf"$e_{{\psi 1}} = \psi_1 - \psi_{{ref}}$ [rad]")
+                _finish(ax[1, j], f"eψ₁ = ψ₁ {MINUS} ψref [rad]")
             else:  # e_k1 = sin k_1 - sin k_d
                 _plot(ax[1, j], t, np.sin(a) - np.sin(d), MEAS)
-                _finish(ax[1, j], rf"$e_{{{s} 1}} = \sin {s}_1 - \sin {s}_d$")
+                _finish(ax[1, j], f"e{s}₁ = sin {s}₁ {MINUS} sin {s}d")
         else:
             ax[1, j].set_axis_off()
         _finish(ax[0, j], f"{c} [deg]", legend=True)
@@ -390,12 +441,12 @@ def _fig09_rates(log: Mapping[str, np.ndarray], out: Path, tel: Sequence[str]) -
     use_e2 = all(n is not None and _has(log, n) for n in e2)
     fig, ax = _new_figure(2 if use_e2 else 1, 3, title)
     for j, (c, col) in enumerate(zip(ATT, ("p_rad_s", "q_rad_s", "r_rad_s"))):
-        s = ATT_TEX[c]
-        _plot(ax[0, j], t, _arr(log, col), MEAS, f"${s}_2$ ({col[0]})")
+        s = ATT_SYM[c]
+        _plot(ax[0, j], t, _arr(log, col), MEAS, f"{s}₂ ({col[0]})")
         _finish(ax[0, j], f"{col[0]} [rad/s]", legend=True)
         if use_e2:
             _plot(ax[1, j], t, _arr(log, e2[j]), MEAS)  # type: ignore[arg-type]
-            _finish(ax[1, j], f"$e_{{{s} 2}} = {s}_2 - {s}_{{2,d}}$ [rad/s]")
+            _finish(ax[1, j], f"e{s}₂ = {s}₂ {MINUS} {s}₂,d [rad/s]")
     note = None if use_e2 else "controller e2 columns of the attitude channels absent: errors not drawn"
     return FigureResult(key, title, _save(fig, out, key), note)
 
@@ -410,20 +461,20 @@ def _motor_pair_figure(log: Mapping[str, np.ndarray], out: Path, key: str, title
     fig, ax = _new_figure(2 if with_ref else 1, len(idx), title)
     for j, i in enumerate(idx):
         y = _arr(log, meas_fmt.format(i))
-        _plot(ax[0, j], t, y, MEAS, f"${sym}_{i}$")
+        _plot(ax[0, j], t, y, MEAS, f"{sym}{str(i).translate(SUB)}")
         if with_ref:
             r = _arr(log, ref_fmt.format(i))
-            _plot(ax[0, j], t, r, REF, f"${sym}_{{{i},ref}}$")
+            _plot(ax[0, j], t, r, REF, f"{sym}{str(i).translate(SUB)},ref")
             _plot(ax[1, j], t, y - r, MEAS)
-            _finish(ax[1, j], f"$e_{{{sym} {i}}}$ [{unit}]")
-        _finish(ax[0, j], f"${sym}_{i}$ [{unit}]", legend=True)
+            _finish(ax[1, j], f"e{sym}{str(i).translate(SUB)} [{unit}]")
+        _finish(ax[0, j], f"{sym}{str(i).translate(SUB)} [{unit}]", legend=True)
     note = None if with_ref else f"reference columns {ref_fmt.format(1)}.. absent or NaN: errors not drawn"
     return FigureResult(key, title, _save(fig, out, key), note)
 
 
 def _fig10_motor_speed(log: Mapping[str, np.ndarray], out: Path, tel: Sequence[str]) -> FigureResult:
     return _motor_pair_figure(log, out, "fig10_motor_speed", "Fig. 10: rotor speed and reference",
-                              "omega_{}_rad_s", "omega_ref_{}_rad_s", r"\omega", "rad/s")
+                              "omega_{}_rad_s", "omega_ref_{}_rad_s", "ω", "rad/s")
 
 
 def _fig11_current(log: Mapping[str, np.ndarray], out: Path, tel: Sequence[str]) -> FigureResult:
@@ -439,14 +490,14 @@ def _estimator_figure(log: Mapping[str, np.ndarray], out: Path, key: str, title:
     fig, ax = _new_figure(2, len(chans), title)
     notes: list[str] = []
     for j in range(len(chans)):
-        _plot(ax[0, j], t, _arr(log, xi1[j]), MEAS, rf"$\xi_{{{labels[j]},1}}$")
+        _plot(ax[0, j], t, _arr(log, xi1[j]), MEAS, f"ξ{labels[j]},1")
         if err[j] is not None:
             _plot(ax[0, j], t, err[j], REF, err_label[j])  # type: ignore[arg-type]
         _finish(ax[0, j], chans[j], legend=True)
-        _plot(ax[1, j], t, _arr(log, xi2[j]), MEAS, rf"$\xi_{{{labels[j]},2}}$")
+        _plot(ax[1, j], t, _arr(log, xi2[j]), MEAS, f"ξ{labels[j]},2")
         d = delta[j]
         if d is not None and _has(log, d):
-            _plot(ax[1, j], t, _arr(log, d), REF, rf"$\delta_{{{labels[j]}}}$ (true)")
+            _plot(ax[1, j], t, _arr(log, d), REF, f"δ{labels[j]} (true)")
         _finish(ax[1, j], chans[j], legend=True)
     if any(e is None for e in err):
         notes.append("tracked error not logged for: " + ", ".join(c for c, e in zip(chans, err) if e is None))
@@ -467,10 +518,10 @@ def _outer_estimators(chs: Sequence[str], key: str, title: str) -> FigFn:
         for c in chs:
             n = _e2_name(names, c)
             err.append(_arr(log, n) if n is not None and _has(log, n) else None)
-        labels = [ATT_TEX.get(c, c) for c in chs]
+        labels = [ATT_SYM.get(c, c) for c in chs]
         return _estimator_figure(log, out, key, title, chs, [f"xi1_{c}" for c in chs],
                                  [f"xi2_{c}" for c in chs], err,
-                                 [f"$e_{{{lab} 2}}$" for lab in labels],
+                                 [f"e{lab}₂" for lab in labels],
                                  [f"delta_{c}" for c in chs], labels)
     return fn
 
@@ -490,7 +541,7 @@ def _motor_estimators(key: str, title: str, xi1_fmt: str, xi2_fmt: str, delta_fm
                 err.append(_arr(log, m) - _arr(log, r) if _has(log, m, r) else None)
         return _estimator_figure(log, out, key, title, [f"motor {i}" for i in idx],
                                  [xi1_fmt.format(i) for i in idx], [xi2_fmt.format(i) for i in idx], err,
-                                 [f"$e_{{{sym},{i}}}$" for i in idx], [delta_fmt.format(i) for i in idx],
+                                 [f"e{sym},{i}" for i in idx], [delta_fmt.format(i) for i in idx],
                                  [f"{sym},{i}" for i in idx])
     return fn
 
@@ -511,7 +562,7 @@ FIGURES: tuple[tuple[str, FigFn], ...] = (
     ("fig13_motor_speed_estimators",
      _motor_estimators("fig13_motor_speed_estimators", "Fig. 13: speed-loop estimators",
                        "xi_omega1_{}", "xi_omega2_{}", "delta_omega_{}", "omega_{}_rad_s", "omega_ref_{}_rad_s",
-                       "e_omega_{}", r"\omega")),
+                       "e_omega_{}", "ω")),
     ("fig14_current_estimators",
      _motor_estimators("fig14_current_estimators", "Fig. 14: current-loop estimators",
                        "xi_i1_{}", "xi_i2_{}", "delta_i_{}", "current_{}_A", "current_ref_{}_A",
@@ -623,11 +674,13 @@ _FIGURE_COST = {"fig13_motor_speed_estimators": 4.8, "fig11_current": 4.5, "fig1
 class EarlyFigureWorkers:
     """Drawing processes forked before a run's loop, warmed while the other core would idle.
 
-    ``start()`` forks one child at the start of ``run_inprocess``: it imports matplotlib and draws a
-    throwaway figure (fonts, mathtext grammar, the Agg renderer: ~0.5 s that would otherwise come
-    after the loop), then forks its siblings (one process per usable core, all warm) and every one
-    waits. ``draw()`` sends them the log's path; each reads ``log.f64`` itself and takes figures one
-    at a time, dearest first, from a shared pipe (one byte a figure), so they finish together. A
+    ``start()`` forks one child at the start of ``run_inprocess``: it imports matplotlib, draws a
+    throwaway figure (fonts, the Agg renderer: ~0.35 s that would otherwise come after the loop), and
+    lays out the figures' panels and ticks ahead (``_prebuild_steps``: ~0.35 s, a quarter of their
+    drawing) until the log is there, then forks its siblings (one process per usable core, all warm,
+    each with a copy of those layouts) and every one waits. ``draw()`` sends them the log's path; each
+    maps ``log.f64`` itself (``_MappedLog``) and takes figures one at a time, dearest first, from a
+    shared pipe (one byte a figure), so they finish together. A
     figure that fails says so in its result, as in ``write_plots``; a figure whose worker died is
     drawn again by ``write_plots`` here. The workers end when the parent closes its pipes (``close``,
     also on any error) and, on Linux, when the parent dies (PR_SET_PDEATHSIG): none is left behind.
@@ -757,22 +810,72 @@ def _die_with_parent() -> None:
 
 def _warm_up() -> None:
     """Draw and encode one small throwaway figure: loads the fonts and builds the renderer's caches."""
-    fig, ax = _new_figure(1, 2, r"warm-up $x_1$")
+    fig, ax = _new_figure(1, 2, f"warm-up x₁ {MINUS} x₁,ref")
     for a in ax.flat:
-        a.plot([0.0, 1.0], [0.0, 1.0], label=r"$\xi_{x,1}$", **MEAS)
-        _finish(a, r"$e_{x 1}$ [m]", legend=True)
+        a.plot([0.0, 1.0], [0.0, 1.0], label="ξφ,1 δθ eψ₂ ω₁", **MEAS)
+        _finish(a, "ex₂ [m]", legend=True)
     fig.savefig(io.BytesIO(), dpi=DPI, format="png", pil_kwargs={"compress_level": 1})
 
 
+class _MappedLog(Mapping[str, np.ndarray]):
+    """``read_log(path)`` as an early worker needs it: the file mapped, a column copied out at its first use.
+
+    Reading the whole log (24 MB for the paper run) into fresh memory cost each worker 0.02-0.28 s (the
+    most on a loaded machine), mapping it and copying out what the figures use (half of the columns)
+    0.01-0.03 s: the mapped file is the page cache the parent has just written. Same values, same PNG
+    bytes (tests/test_figures_fast.py).
+    """
+
+    def __init__(self, path: Path) -> None:
+        from .logging import DTYPE, read_columns
+
+        cols = read_columns(path)
+        n_rows = os.stat(path).st_size // (DTYPE.itemsize * len(cols))  # a trailing partial row is dropped
+        self._rows = np.memmap(path, dtype=DTYPE, mode="r", shape=(n_rows, len(cols)))
+        self._index = {c: j for j, c in enumerate(cols)}
+        self._got: dict[str, np.ndarray] = {}
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        got = self._got.get(name)
+        if got is None:
+            got = self._got[name] = np.array(self._rows[:, self._index[name]], dtype=np.float64)
+        return got
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._index
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._index)
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+
+def _readable(fd: int) -> bool:
+    """Something (or the end) waits on ``fd``: read now, it will not block."""
+    import select
+
+    return bool(select.select([fd], [], [], 0.0)[0])
+
+
 def _early_worker_main(ctl_r: list[int], task_r: int, res_w: list[int]) -> int:
-    """The first worker: warm up, fork the others, then each draws what it takes from the task pipe."""
+    """The first worker: warm up, lay out figures ahead, fork the others, then each draws what it takes
+    from the task pipe."""
     import gc
     import pickle
 
     _die_with_parent()
     parent = os.getppid()
+    # As _worker_init: the figures' reference cycles (the warm-up's, those laid out ahead, those drawn) die
+    # with the process; collecting them costs ~10 % of its CPU and would stall a step laid out ahead ~50 ms.
+    gc.disable()
     _import_matplotlib()
     _warm_up()
+    # While the run's loop goes on, lay out the figures ahead (their panels and ticks, a quarter of the
+    # drawing), a step at a time until the parent sends the log; the siblings forked below inherit them.
+    for _ in _prebuild_steps():
+        if _readable(ctl_r[0]):
+            break
     me = 0
     kids: list[int] = []
     for i in range(1, len(ctl_r)):
@@ -791,14 +894,16 @@ def _early_worker_main(ctl_r: list[int], task_r: int, res_w: list[int]) -> int:
             os.close(res_w[i])
     if me == 0 and os.getppid() != parent:
         return 1  # the run ended while warming up
-    gc.disable()  # as _worker_init: the figures' reference cycles die with the process
     head = _read_exact(ctl_r[me], 8)
     body = _read_exact(ctl_r[me], int.from_bytes(head, "little")) if head is not None else None
     if body is not None:  # else the run ended without figures: nothing to draw
         from .logging import read_log
 
         log_path, out, tel = pickle.loads(body)
-        log = read_log(Path(log_path))
+        try:
+            log: Mapping[str, np.ndarray] = _MappedLog(Path(log_path))
+        except (OSError, ValueError):  # e.g. an empty log, which cannot be mapped
+            log = read_log(Path(log_path))
         while (b := os.read(task_r, 1)):
             key, fn = FIGURES[b[0]]
             msg = pickle.dumps(_draw_one(key, fn, log, Path(out), tel))
@@ -1410,7 +1515,7 @@ def _overlay_position(runs: Sequence[tuple[str, Mapping[str, np.ndarray], Any]],
                 e = _arr(log, f"e{a}_m") if _has(log, f"e{a}_m") else p - r
                 _plot(ax[1, j], t, e, {"color": f"C{k}", "linewidth": 1.0}, lab)
         _finish(ax[0, j], f"{a} [m]", legend=True)
-        _finish(ax[1, j], f"$e_{a}$ [m]", legend=True)
+        _finish(ax[1, j], f"e{a} [m]", legend=True)
     return _save(fig, out, "compare_position")
 
 
@@ -1440,7 +1545,7 @@ def _overlay_motors(runs: Sequence[tuple[str, Mapping[str, np.ndarray], Any]], o
         for k, (lab, log) in enumerate(usable):
             if _has(log, f"omega_{i}_rad_s"):
                 _plot(a, _arr(log, "t_s"), _arr(log, f"omega_{i}_rad_s"), {"color": f"C{k}", "linewidth": 0.8}, lab)
-        _finish(a, rf"$\omega_{i}$ [rad/s]", legend=True)
+        _finish(a, f"ω{str(i).translate(SUB)} [rad/s]", legend=True)
     return _save(fig, out, "compare_motor_speed")
 
 
@@ -1517,7 +1622,7 @@ def draw_raw_target_error(log: Mapping[str, np.ndarray], raw_target_m: np.ndarra
     fig, ax = _new_figure(2, 3, title)
     for j, a in enumerate(AXES):
         p, r = _arr(log, f"{a}_m"), _arr(log, f"{a}_ref_m")
-        _plot(ax[0, j], t, p, MEAS, f"${a}_1$")
+        _plot(ax[0, j], t, p, MEAS, f"{a}₁")
         _plot(ax[0, j], t, r, REF, "shaped reference")
         _plot(ax[0, j], t, raw[:, j], {"color": "tab:blue", "linestyle": ":", "linewidth": 1.2}, "raw target")
         _finish(ax[0, j], f"{a} [m]", legend=True)
@@ -1525,7 +1630,7 @@ def draw_raw_target_error(log: Mapping[str, np.ndarray], raw_target_m: np.ndarra
         _plot(ax[1, j], t, p - r, MEAS, "to the shaped reference")
         _plot(ax[1, j], t, p - raw[:, j], {"color": "tab:blue", "linewidth": 1.0}, "to the raw target")
         ax[1, j].set_yscale("symlog", linthresh=1e-4)
-        _finish(ax[1, j], f"$e_{a}$ [m] (symlog)", legend=True)
+        _finish(ax[1, j], f"e{a} [m] (symlog)", legend=True)
         ax[1, j].set_title(f"({'def'[j]}) error in {a}")
     return FigureResult(key, title, _save(fig, out, key))
 

@@ -1,6 +1,7 @@
 """The figures' speed-ups change no pixel: ticks built only inside the view, drawing children that
-collect no garbage, and workers forked before the run give the PNGs of the stock settings byte for byte.
-One style rule saves drawing: a column's time axis is numbered once, at its bottom."""
+collect no garbage, figures laid out ahead of time, the log mapped instead of read, and workers forked
+before the run give the PNGs of the stock settings byte for byte. Two style rules save drawing: a
+column's time axis is numbered once, at its bottom, and labels are plain Unicode text, not mathtext."""
 
 from __future__ import annotations
 
@@ -61,6 +62,64 @@ print([f.title for f in got], gc.isenabled())
                        text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "['False', 'False'] True", r.stdout
+
+
+def test_figures_laid_out_ahead_draw_the_same_png_bytes_as_fresh_ones(tmp_path):
+    log = synthetic_log(n=600)
+    keys = KEYS + ("fig04_wind", "fig11_current")
+    fresh = rp.write_plots(log, tmp_path / "fresh", TEL, only=keys, workers=1)
+    steps = rp._prebuild_steps()
+    for _ in range(52):  # 2 x 4, 2 x 4 and 2 x 3 complete, then a 2 x 3 with two of its six panels ticked
+        next(steps)
+    steps.close()
+    assert rp._PREBUILT and any(rp._PREBUILT.values())
+    try:
+        ahead = rp.write_plots(log, tmp_path / "ahead", TEL, only=keys, workers=1)
+        used = {k: len(v) for k, v in rp._PREBUILT.items()}
+    finally:
+        rp._PREBUILT.clear()
+    assert used[(2, 4, (16.8, 6.3))] == 0 and used[(2, 3, (4.2 * 3, 6.3))] == 0  # taken, not built again
+    assert ahead == fresh and all(f.filename for f in fresh)
+    for f in fresh:
+        assert (tmp_path / "ahead" / f.filename).read_bytes() == (tmp_path / "fresh" / f.filename).read_bytes(), f.key
+
+
+def test_a_layout_abandoned_midway_is_never_handed_out():
+    steps = rp._prebuild_steps(((2, 4),))
+    for _ in range(3):  # three of its eight panels
+        next(steps)
+    steps.close()
+    assert not any(rp._PREBUILT.values())
+    rp._PREBUILT.clear()
+
+
+def test_the_paper_figures_parse_no_mathtext(tmp_path, monkeypatch):
+    """Each "$...$" label costs ~3 ms of pyparsing: the labels are Unicode (φ, ξ, ω, subscript digits)."""
+    from matplotlib.mathtext import MathTextParser
+
+    parsed: list[str] = []
+    real = MathTextParser.parse
+    monkeypatch.setattr(MathTextParser, "parse", lambda self, s, *a, **k: parsed.append(s) or real(self, s, *a, **k))
+    figs = rp.write_plots(synthetic_log(n=300), tmp_path, TEL, workers=1)
+    assert len(figs) == len(rp.FIGURE_KEYS) and all(f.filename for f in figs)
+    assert parsed == []
+
+
+def test_a_mapped_log_reads_as_read_log(tmp_path):
+    from bridge.logging import LOG_FILE, LogWriter, read_log
+
+    log = synthetic_log(n=50)
+    path = tmp_path / LOG_FILE
+    with LogWriter(path, list(log)) as w:
+        w.write_rows(np.column_stack(list(log.values())))
+    with open(path, "ab") as f:
+        f.write(b"\0" * 12)  # a trailing partial row, from a writer that died mid-row: dropped by both
+    mapped, read = rp._MappedLog(path), read_log(path)
+    assert list(mapped) == list(read) and len(mapped) == len(read)
+    assert "x_m" in mapped and "nope" not in mapped and mapped.get("nope") is None
+    for name in read:
+        np.testing.assert_array_equal(mapped[name], read[name])
+        assert mapped[name].flags.c_contiguous and mapped[name] is mapped[name]  # copied out once
 
 
 def test_a_column_sharing_its_time_range_numbers_only_its_bottom_axis():
