@@ -30,6 +30,11 @@ reported next to a reference measured in the same run:
   (``bridge.mavlink.offboard.OffboardCompanion``) run in another process on
   a UDP socket, median and p99 (the lockstep wait of the mock run next to
   it, mean and max);
+- ``whole_run``: ``quadlink run`` of the paper scenario in process as a
+  child process, with its figures and with ``--no-figures`` in turn: wall
+  time from start to exit beyond the loop's own (the summary's ``wall_s``);
+  the imports, the set-up, the log read back, the summary, the report and
+  the 12 figures;
 - ``peak_rss_mib``: the bench process's peak resident memory
   (``resource.getrusage``), and its children's.
 
@@ -50,6 +55,7 @@ import platform
 import resource
 import socket
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -673,6 +679,34 @@ def px4_run(launcher: str, seconds: float, version: str = "v1.15") -> dict[str, 
             "simulator_cpu_share": hil.get("simulator_cpu_share_of_wall")}
 
 
+def whole_run(scenario_path: str, rounds: int) -> dict[str, Any]:
+    """``quadlink run SCENARIO`` in process as a child, with and without figures in turn (``rounds`` of
+    each): wall time from start to exit beyond the loop's own, min and median."""
+    out: dict[str, Any] = {"scenario": scenario_path, "rounds": rounds}
+    beyond: dict[str, list[float]] = {"figures": [], "no_figures": []}
+    with tempfile.TemporaryDirectory() as d:
+        for i in range(rounds):
+            for kind in ("figures", "no_figures"):
+                run_dir = os.path.join(d, f"{kind}-{i}")
+                cmd = [sys.executable, "-m", "bridge.cli", "run", scenario_path, "--out", run_dir, "--no-progress"]
+                if kind == "no_figures":
+                    cmd.append("--no-figures")
+                t0 = time.perf_counter()
+                proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+                wall = time.perf_counter() - t0
+                try:
+                    with open(os.path.join(run_dir, "summary.json"), encoding="utf-8") as f:
+                        loop_s = float(json.load(f)["wall_s"])
+                except (OSError, ValueError, KeyError, TypeError):
+                    return {**out, "status": "failed", "error": f"exit {proc.returncode}: {proc.stderr[-500:]}"}
+                beyond[kind].append(wall - loop_s)
+    for kind, v in beyond.items():
+        out[f"beyond_loop_s_{kind}_min"] = min(v)
+        out[f"beyond_loop_s_{kind}_median"] = statistics.median(v)
+    out["figures_s_median"] = out["beyond_loop_s_figures_median"] - out["beyond_loop_s_no_figures_median"]
+    return out
+
+
 # ----------------------------------------------------------------------------- report
 def machine() -> dict[str, Any]:
     model = platform.processor() or platform.machine()
@@ -779,6 +813,8 @@ def run_bench(*, quick: bool = False, scenario: str = "scenarios/paper_simulink.
             res["px4"] = px4_run(str(launcher), 10.0)
         except Exception as exc:  # PX4 is a fixture outside quadlink: a failed start is reported, not fatal
             res["px4"] = {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
+    log("whole in-process run, with and without figures ...")
+    res["whole_run"] = whole_run(scenario, 1 if quick else 3)
     rss = peak_rss()
     res["peak_rss_mib"] = rss["self"]
     res["peak_rss_children_mib"] = rss["children"]
@@ -860,6 +896,12 @@ def table_rows(r: dict[str, Any]) -> list[tuple[str, str, str]]:
              f"{st['controller_step'] / st['controller_step_compiled_robust']:.0f}x / "
              f"{st['controller_step_px4_pid'] / st['controller_step_compiled_px4_pid']:.0f}x faster than Python"),
         ]
+    wr = r.get("whole_run") or {}
+    if wr.get("status") != "failed" and wr.get("beyond_loop_s_figures_median") is not None:
+        rows.append(("whole `quadlink run` in process, beyond its loop", _fmt(wr["beyond_loop_s_figures_median"], " s", 2),
+                     f"with the 12 figures (min {wr['beyond_loop_s_figures_min']:.2f} s); "
+                     f"{wr['beyond_loop_s_no_figures_median']:.2f} s with --no-figures, "
+                     f"{wr['rounds']} round(s) each, interleaved"))
     if ip.get("loop_wall_s") and ip.get("sim_s"):
         rows.append(("compiled loop, per 1 ms controller step", _fmt(1e3 * ip["loop_wall_s"] / ip["sim_s"], " us", 2),
                      "reference, controller, 8 ESC ticks, rigid body, wind, sensors and the log row"))

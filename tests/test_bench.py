@@ -33,6 +33,8 @@ REQUIRED = (
     "peak_rss_mib",
     "floor.real_time_factor",
     "floor.socket_real_time_factor",
+    "whole_run.beyond_loop_s_figures_median",
+    "whole_run.beyond_loop_s_no_figures_median",
 )
 
 
