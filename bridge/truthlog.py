@@ -28,6 +28,7 @@ if JIT_ENABLED:
                                        "controllers/motor_loop.py"))
 
 
+_NAN = float("nan")
 MOTOR_ESTIMATOR_NAMES = ("xi_omega1", "xi_omega2", "xi_i1", "xi_i2", "e_omega", "e_i", "delta_omega", "delta_i")
 
 
@@ -78,14 +79,20 @@ class TruthLog:
             self._packed = packed
             self._D = motor_delta_params(self._deltas) if self._deltas is not None else np.zeros(0)
             self._speed_loop = bool(packed.G[G_SPEED_LOOP])
+            self._kernel = _truth_row
             self.write = self._write_compiled  # type: ignore[method-assign]
 
     def _write_compiled(self) -> None:
         """``write`` from the compiled plant's arrays in one kernel call (the same row, bit for bit)."""
         P, tr = self._packed, self.sim.truth
         off = self.clock_offset()
-        _truth_row(self._row, self.n, P.X, P.M, P.F, P.MOT, P.bat, P.eul, P.lawS, self._D, self._speed_loop,
-                   tr.crashed, float("nan") if off is None else float(off), tr.t_us)
+        args = (self._row, self.n, P.X, P.M, P.F, P.MOT, P.bat, P.eul, P.lawS, self._D, self._speed_loop,
+                bool(tr.crashed), _NAN if off is None else float(off), int(tr.t_us))
+        self._kernel(*args)
+        if self._kernel is _truth_row:  # compiled now: its overload, without numba's dispatch (plant.direct_entry)
+            from .mavlink.plant import direct_entry
+
+            self._kernel = direct_entry(_truth_row, args)
         self.writer.write_row(self._row)
 
     def write(self) -> None:

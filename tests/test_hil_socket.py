@@ -378,3 +378,176 @@ def test_sigint_shuts_the_server_down_cleanly() -> None:
     assert "stopped (stopped)" in rest
     with pytest.raises(OSError):  # and the port is closed
         socket.create_connection(("127.0.0.1", port), timeout=1.0).close()
+
+
+# ----------------------------------------------------------------------------- the steady lockstep's fast path
+class RawLockstepClient:
+    """A PX4-like client on a raw socket: heartbeat, then one HIL_ACTUATOR_CONTROLS per HIL_SENSOR (a fixed
+    thrust pattern of the step number, so two runs answer alike); every byte received is kept."""
+
+    def __init__(self, port: int) -> None:
+        self.sock = socket.create_connection(("127.0.0.1", port), timeout=TIMEOUT_S)
+        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.conn = MavlinkConnection(1, 1)
+        self.received = bytearray()
+        self.times: list[int] = []
+        self.other: list = []
+        self.sock.sendall(self.conn.send(self.conn.mav.heartbeat_encode(2, 12, 0, 0, 3)))
+
+    def answer(self, msg) -> bytes:
+        k = len(self.times)
+        u = [0.5 + 0.01 * ((k + j) % 7) for j in range(4)] + [0.0] * 12
+        return self.conn.send(mavlink2.MAVLink_hil_actuator_controls_message(msg.time_usec, u, 129, 1))
+
+    def run(self, steps: int, extra: dict[int, bytes] | None = None) -> None:
+        """Answer ``steps`` HIL_SENSOR; ``extra[k]`` goes out (alone) before the k-th answer."""
+        deadline = time.monotonic() + TIMEOUT_S
+        while len(self.times) < steps:
+            assert time.monotonic() < deadline, f"no HIL_SENSOR after {len(self.times)} steps"
+            data = self.sock.recv(65536)
+            assert data, "the server closed the connection"
+            self.received += data
+            self.conn.receive_data(data)
+            for msg in self.conn.events():
+                if msg.get_type() != "HIL_SENSOR":
+                    self.other.append(msg)
+                    continue
+                if extra and len(self.times) in extra:
+                    self.sock.sendall(extra[len(self.times)])
+                    time.sleep(0.002)  # a segment of its own
+                self.sock.sendall(self.answer(msg))
+                self.times.append(msg.time_usec)
+
+    def settle(self) -> None:
+        """Read up to the next HIL_SENSOR without answering it: the server then waits for its answer."""
+        deadline = time.monotonic() + TIMEOUT_S
+        while True:
+            assert time.monotonic() < deadline, "no HIL_SENSOR"
+            data = self.sock.recv(65536)
+            assert data, "the server closed the connection"
+            self.received += data
+            self.conn.receive_data(data)
+            if any(m.get_type() == "HIL_SENSOR" for m in self.conn.events()):
+                return
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def _compiled_server(speed: float) -> Server:
+    """serve_hil on paper_px4's plant on compiled physics (the lean HIL step), one boot step."""
+    from bridge.mavlink.plant import compiled_plant
+    from bridge.mavlink.sim_server import _build_simulator
+    from bridge.scenario import load_scenario
+
+    s = Server.__new__(Server)
+    plant = compiled_plant(_build_simulator(load_scenario(str(REPO / "scenarios" / "paper_px4.yaml"))))
+    assert plant is not None
+    s.sim, s.u_h = plant, 0.5
+    s.core = core = HilSimulatorCore(plant, HilConfig(boot_steps=1))
+    s.fast_steps = 0  # steps the fast path took (HilSimulatorCore.step_on_answer granted a step)
+    step_on_answer = core.step_on_answer
+
+    def counted(buf: bytearray, n: int) -> bytes | None:
+        data = step_on_answer(buf, n)
+        s.fast_steps += data is not None
+        return data
+
+    core.step_on_answer = counted  # type: ignore[method-assign]
+    s.transport = TcpServer("127.0.0.1", 0)
+    s.stop, s.result, s.error = threading.Event(), None, None
+    s.thread = threading.Thread(target=s._run, args=(speed,), daemon=True)
+    s.thread.start()
+    return s
+
+
+def test_the_fast_path_sends_the_general_loops_bytes_on_the_lean_step() -> None:
+    """Unpaced lockstep takes the fast path (one receive, the kernel's decode, the step, the send); paced
+    (here at 10^6 times real time, so never waiting) it takes the general loop: the same bytes, step for
+    step, and the same link statistics."""
+    runs = []
+    for speed in (0.0, 1e6):
+        s = _compiled_server(speed)
+        c = RawLockstepClient(s.transport.port)
+        try:
+            c.run(400)
+            c.settle()  # the 401st step's sensors: the server now waits for their answer
+            runs.append((bytes(c.received), s.core.statistics.as_dict(), s.core.conn.statistics.as_dict(),
+                         c.times, s.fast_steps))
+        finally:
+            c.close()
+            s.shutdown()
+        assert s.core._lean is not None and s.result is not None
+    (fast, hil_f, link_f, t_f, n_fast), (slow, hil_s, link_s, t_s, n_slow) = runs
+    assert n_fast > 350 and n_slow == 0  # the first run took the fast path, the paced one never did
+    assert t_f == t_s == [4000 * (k + 1) for k in range(400)]
+    assert len(fast) > 400 * 100 and fast == slow
+    assert hil_f == hil_s and hil_f["steps"] == 401 and hil_f["actuator_messages"] == 400
+    assert link_f == link_s
+
+
+def test_hostile_bytes_in_the_steady_lockstep_are_dropped_counted_and_the_run_goes_on() -> None:
+    """Garbage, a corrupted answer and a command between two answers on the fast path: the garbage and the
+    bad frame are dropped and counted, the command is acknowledged, and every step is still one answer."""
+    s = _compiled_server(0.0)
+    c = RawLockstepClient(s.transport.port)
+    bad = bytearray(c.answer(mavlink2.MAVLink_hil_sensor_message(0, *([0.0] * 13), 0, 0)))
+    bad[20] ^= 0x10
+    cmd = c.conn.send(c.conn.mav.command_long_encode(1, 51, 511, 0, 331, 8000, 0, 0, 0, 0, 0))
+    try:
+        c.run(300, extra={100: bytes(random.Random(3).randrange(256) for _ in range(3000)), 150: bytes(bad),
+                          200: cmd})
+        c.run(310)  # the ACK comes with the next steps
+        c.settle()  # the last answer taken
+    finally:
+        c.close()
+        s.shutdown()
+    assert c.times == [4000 * (k + 1) for k in range(310)]
+    assert s.fast_steps > 250  # the steady lockstep's fast path met the hostile bytes
+    link = s.core.conn.statistics
+    assert link.garbage_bytes > 1000 and link.bad_crc >= 1
+    assert s.core.statistics.actuator_messages == 310 and s.core.statistics.commands_received == 1
+    acks = [m for m in c.other if m.get_type() == "COMMAND_ACK"]
+    assert [(a.command, a.result) for a in acks] == [(511, mavlink2.MAV_RESULT_ACCEPTED)]
+
+
+def test_the_fast_path_checks_stop_while_the_autopilot_is_silent() -> None:
+    """A client that stops answering in the steady lockstep: serve_hil still sees stop within its 50 ms
+    bound (plus the machine's jitter), not at the next answer."""
+    s = _compiled_server(0.0)
+    c = RawLockstepClient(s.transport.port)
+    try:
+        c.run(50)
+        time.sleep(0.2)  # silent: the server waits in its receive
+        t0 = time.monotonic()
+        s.stop.set()
+        s.thread.join(TIMEOUT_S)
+        stopped_s = time.monotonic() - t0
+    finally:
+        c.close()
+        s.shutdown()
+    assert s.result is not None and s.result.reason == "stopped"
+    assert stopped_s < 0.5
+
+
+def test_a_second_client_is_refused_while_the_fast_path_serves_the_first() -> None:
+    s = _compiled_server(0.0)
+    c = RawLockstepClient(s.transport.port)
+    try:
+        c.run(20)
+        second = socket.create_connection(("127.0.0.1", s.transport.port), timeout=TIMEOUT_S)
+        try:
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 0.5:  # the first keeps flying, past the 0.1 s restart grace
+                c.run(len(c.times) + 20)
+            refused = s.transport.statistics.refused_connections  # while the first was stepping
+            second.settimeout(2.0)
+            assert second.recv(1) == b""  # closed, never served
+        finally:
+            second.close()
+        steps = len(c.times)
+    finally:
+        c.close()
+        s.shutdown()
+    assert refused == 1 and s.transport.statistics.connections == 1
+    assert c.times == [4000 * (k + 1) for k in range(steps)] and s.fast_steps > steps // 2

@@ -227,3 +227,58 @@ def test_a_bad_actuator_frame_on_the_compiled_path_is_dropped_and_counted():
     frames = st.frames_in
     core.receive_data(good[:-3])  # a truncated frame: waits for its end, decodes nothing
     assert st.frames_in == frames and core.statistics.actuator_messages == 1
+
+
+@pytest.mark.skipif(not JIT_ENABLED, reason="the compiled plant needs numba")
+def test_step_on_answer_is_receive_then_step_then_send():
+    """The steady lockstep's one call (``HilSimulatorCore.step_on_answer``, the answer in a reused buffer)
+    queues and counts exactly what ``receive_data``, ``step`` and ``data_to_send`` do, for good answers,
+    stale ones, commands, garbage and a frame split over two reads; and it steps only when a step is
+    granted."""
+    a = _chain("scenarios/paper_px4.yaml", 4000, True)
+    b = _chain("scenarios/paper_px4.yaml", 4000, True)
+    buf = bytearray(65536)
+    rng = np.random.default_rng(5)
+    for (plant, core, _) in (a, b):
+        core.step()
+        core.data_to_send()
+    stepped = 0
+    for k in range(300):
+        t = a[0].t_us
+        u = [float(v) for v in 0.5 + 0.05 * rng.standard_normal(4)] + [0.0] * 12
+        if k % 50 == 7:
+            u[1] = float("nan")  # counted, set to 0
+        if k % 50 == 9:
+            u[2] = 1.5  # clamped
+        frames = [a[2].send(mavlink2.MAVLink_hil_actuator_controls_message(t, u, 129, 1))]
+        b[2].send(mavlink2.MAVLink_hil_actuator_controls_message(t, u, 129, 1))  # b's sequence numbers alike
+        if k % 40 == 13:  # a stale answer first (an older HIL_SENSOR): no step
+            frames.insert(0, a[2].send(mavlink2.MAVLink_hil_actuator_controls_message(t - 4000, u, 129, 1)))
+            b[2].send(mavlink2.MAVLink_hil_actuator_controls_message(t - 4000, u, 129, 1))
+        if k % 40 == 21:  # a command in its own read
+            frames.insert(0, a[2].send(a[2].mav.command_long_encode(1, 51, 511, 0, 147, 200000, 0, 0, 0, 0, 0)))
+            b[2].send(b[2].mav.command_long_encode(1, 51, 511, 0, 147, 200000, 0, 0, 0, 0, 0))
+        if k % 40 == 29:  # garbage, then the answer split over two reads
+            frames = [bytes(rng.integers(0, 256, 300, dtype=np.uint8)), frames[0][:9], frames[0][9:]]
+        for data in frames:
+            _, ca, _ = a
+            _, cb, _ = b
+            buf[:len(data)] = data
+            got = ca.step_on_answer(buf, len(data))
+            cb.receive_data(data)
+            want = None
+            if cb.ready_to_step():
+                cb.step()
+                want = cb.data_to_send()
+            assert got == want, k
+            if got is None:
+                assert ca.data_to_send() == cb.data_to_send(), k
+            else:
+                stepped += 1
+    (_, ca, _), (_, cb, _) = a, b
+    assert stepped == 300 and ca.statistics.steps == cb.statistics.steps
+    assert ca.statistics.as_dict() == cb.statistics.as_dict()
+    assert ca.statistics.nan_controls == 6 and ca.statistics.clamped_controls == 6
+    assert ca.statistics.stale_actuator_messages > 0 and ca.statistics.commands_received > 0
+    assert ca.conn.statistics.as_dict() == cb.conn.statistics.as_dict() and ca.conn.statistics.garbage_bytes > 0
+    assert np.array_equal(a[0].X, b[0].X) and np.array_equal(a[0].M, b[0].M)

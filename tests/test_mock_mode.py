@@ -96,12 +96,34 @@ def test_the_mock_run_agrees_with_the_inprocess_run(runs):
     assert d.max() < 0.02 and d[-1] < 0.005
 
 
+def _lockstep_timeouts(res) -> int:
+    return res.summary["mavlink"]["api"]["lockstep_round_trip_ms"]["timeouts"]
+
+
+def _differing_logs(a: Path, b: Path) -> list[str]:
+    return [name for name in ("log.f64", "offboard.f64", "log.columns.json", "offboard.columns.json")
+            if (a / name).read_bytes() != (b / name).read_bytes()]
+
+
 def test_two_mock_runs_write_byte_identical_logs(runs):
-    """Lockstep through simulator, autopilot and companion: wall-clock timing never enters the flight."""
-    a, b = runs["mock"].out_dir, runs["mock2"].out_dir
-    for name in ("log.f64", "offboard.f64", "log.columns.json", "offboard.columns.json"):
-        assert (a / name).read_bytes() == (b / name).read_bytes(), name
-    assert runs["mock"].summary["final_position_error_m"] == runs["mock2"].summary["final_position_error_m"]
+    """Lockstep through simulator, autopilot and companion: wall-clock timing never enters the flight.
+
+    The one documented exception (bridge/mavlink/autopilot.py, "Lockstep through the companion"): a
+    companion answer later than ``companion_wait_us`` (100 ms of host time) is flown without. Every run
+    has one such miss, after the companion has left; a pair in which a run missed more (a machine
+    stalled for 100 ms) is flown again, once, and that pair must then be identical."""
+    pair = (runs["mock"], runs["mock2"])
+    differ = _differing_logs(pair[0].out_dir, pair[1].out_dir)
+    missed = [_lockstep_timeouts(r) for r in pair]
+    if differ and max(missed) > 1:
+        retry = runs["base"] / "determinism_retry"
+        with ThreadPoolExecutor(2) as pool:
+            pair = tuple(pool.map(lambda k: run_mock(runs["scenario"], retry / f"mock{k}", progress=False,
+                                                     write_report=False), (1, 2)))
+        differ = _differing_logs(pair[0].out_dir, pair[1].out_dir)
+        missed = [_lockstep_timeouts(r) for r in pair]
+    assert not differ, (differ, "lockstep timeouts per run:", missed)
+    assert pair[0].summary["final_position_error_m"] == pair[1].summary["final_position_error_m"]
 
 
 def test_the_summary_has_the_mavlink_link_statistics(runs):
@@ -139,10 +161,14 @@ def test_every_program_is_stopped_after_the_runs(runs):
 
 
 def test_a_run_that_fails_still_stops_all_three_programs(runs):
-    """A wall-clock bound too short for the flight: the run fails, says why, and leaves nothing behind."""
+    """A wall-clock bound too short for the flight: the run fails, says why, and leaves nothing behind.
+
+    30 s of flight in 2 s of wall time: 15x real time, beyond what the chain does on any machine (the
+    scenario's own 3 s would fit in 2 s on a fast one)."""
     out = runs["base"] / "too_short"
     t0 = time.monotonic()
-    res = run_mock(runs["scenario"], out, progress=False, write_report=False, wall_timeout_s=2.0)
+    res = run_mock(load_scenario(str(SCENARIO), ["duration_s=30"]), out, progress=False, write_report=False,
+                   wall_timeout_s=2.0)
     assert res.summary["status"] == "failed" and res.exit_code != 0
     assert "offboard" in res.summary["error"]  # the companion gave up (its --timeout) and said so
     assert time.monotonic() - t0 < 30

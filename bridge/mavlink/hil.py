@@ -60,7 +60,11 @@ objects: the same bytes (tests/test_lean_step.py), at ~1.5-5 us a message. On
 a compiled plant one kernel (``bridge.mavlink.hil_kernel``) frames the whole
 step, up to the first stream it does not pack (HEARTBEAT, ESC_INFO,
 BATTERY_STATUS: 1 Hz at most), and decodes a lone HIL_ACTUATOR_CONTROLS; the
-same bytes again, and the same statistics.
+same bytes again, and the same statistics. ``step_on_answer`` is the steady
+lockstep's turn in one call (sim_server's fast path): the answer, from a
+receive buffer the transport reuses, taken as ``receive_data`` takes it, then
+the step it grants and its bytes; exactly ``receive_data``, ``step``,
+``data_to_send`` (tests/test_lean_step.py).
 What PX4 reads of them (v1.13 ``simulator_mavlink``): HIL_SENSOR and HIL_GPS
 (its sensors), ODOMETRY (vision/mocap odometry by ``estimator_type``),
 HIL_STATE_QUATERNION (ground truth for its log, at the interval it asks:
@@ -391,6 +395,10 @@ class HilSimulatorCore:
             if act is not None:
                 self._actuators(*act)
                 return
+        self._parse(data)
+
+    def _parse(self, data: bytes) -> None:
+        """Bytes through the general parser (which drops and counts anything malformed)."""
         self.conn.receive_data(data)
         for msg in self.conn.events():
             self.on_message(msg)
@@ -423,20 +431,24 @@ class HilSimulatorCore:
         armed = bool(mode & _MODE_FLAG_ARMED)
         u = self._u
         nan = clamped = 0
+        nc = len(controls)
         for k in range(self.n_motors):
-            v = controls[k] if k < len(controls) else 0.0
-            if v != v or v == _INF or v == -_INF:
-                nan += 1
-                v = 0.0
-            elif v < 0.0:
-                clamped += 1
-                v = 0.0
-            elif v > 1.0:
-                clamped += 1
-                v = 1.0
+            v = controls[k] if k < nc else 0.0
+            if not (0.0 <= v <= 1.0):  # the rare case (NaN fails every comparison)
+                if v != v or v == _INF or v == -_INF:
+                    nan += 1
+                    v = 0.0
+                elif v < 0.0:
+                    clamped += 1
+                    v = 0.0
+                else:
+                    clamped += 1
+                    v = 1.0
             u[k] = v if armed else 0.0
-        st.nan_controls += nan
-        st.clamped_controls += clamped
+        if nan:
+            st.nan_controls += nan
+        if clamped:
+            st.clamped_controls += clamped
         if not armed:
             st.disarmed_actuator_messages += 1
         self.sim.set_actuators(u, armed=armed)
@@ -527,6 +539,35 @@ class HilSimulatorCore:
                 st.boot_steps += 1
                 if self._boot_left == 0 and not self.actuator_seen:
                     st.boot_bound_reached = True
+        self._run_step()
+
+    def step_on_answer(self, buf: bytearray, n: int) -> bytes | None:
+        """The steady lockstep's turn in one call: take ``buf[:n]`` (bytes from the autopilot, in a buffer
+        the caller reuses) as ``receive_data`` takes them and, when they grant a step, run it
+        (``step``) and return everything queued (``data_to_send``); None when no step may run (what
+        was queued meanwhile, e.g. a COMMAND_ACK, stays for ``data_to_send``). For a lockstep link past
+        the boot, unpaced: the caller's general loop handles everything else."""
+        lean = self._lean
+        if lean is not None and not self.conn.pending_bytes:
+            act = lean.actuators_in(buf, n)
+            if act is not None:
+                self._actuators(*act)
+            else:
+                self._parse(bytes(buf[:n]))
+        else:
+            self._parse(bytes(buf[:n]))
+        if not self._credit or self.safing or not self.autopilot_seen or not self.config.lockstep:
+            return None
+        self._credit = False
+        self._run_step()
+        out = self._out
+        data = b"".join(out) if len(out) > 1 else out[0]
+        out.clear()
+        return data
+
+    def _run_step(self) -> None:
+        """The step itself: advance the simulator and queue the step's messages."""
+        st = self.statistics
         sim = self.sim
         sim.advance(self.config.step_us)
         st.steps += 1
@@ -535,17 +576,14 @@ class HilSimulatorCore:
         lean = self._lean
         if lean is not None:
             # HIL_SENSOR, HIL_GPS and the due streams up to the first it does not pack, in one kernel call
-            kinds, k = lean.kinds, 0
-            for mid in due:
-                if mid not in kinds:
-                    break
-                k += 1
-            data, gps = lean.encode(t, [kinds[mid] for mid in due[:k]])
+            data, gps, k = lean.encode_due(t, due)
             self._out.append(data)
             st.hil_sensor_sent += 1
             if gps:
                 st.hil_gps_sent += 1
-            due = due[k:]
+            if k < len(due):  # the rest (HEARTBEAT, ESC_INFO, BATTERY_STATUS) in Python
+                for mid in due[k:]:
+                    self._emit_stream(mid, t)
         else:
             self._absorb()
             self._emit_sensor(t)
@@ -553,8 +591,8 @@ class HilSimulatorCore:
             if gps is not None:
                 self._emit_gps(t, gps)
                 self._sensors.gps = None
-        for mid in due:
-            self._emit_stream(mid, t)
+            for mid in due:
+                self._emit_stream(mid, t)
         self._last_sensor_time_us = t
 
     def _due_streams(self, t: int) -> list[int]:

@@ -29,6 +29,7 @@ from sim.jit import JIT_ENABLED, kernel, refresh_cache_on_change
 from .core import MAVLink_esc_status_message, mavlink2
 
 from . import units
+from .plant import direct_entry
 from .wire_kernel import HEADER_LEN, crc_ok, get_f32, get_uint, put_f32, put_frame, put_uint
 
 if JIT_ENABLED:
@@ -343,10 +344,17 @@ class LeanHilStep:
         self.kinds = {m: k for m, k in KIND_OF_MSG.items() if k != KIND_ESC_STATUS or n_motors == 4}
         self.plan = np.zeros(len(KIND_OF_MSG), dtype=np.int64)
         self._rpm_frames = n_motors
+        self._plans: dict[tuple[int, ...], tuple[np.ndarray, int, list[tuple[str, int]]]] = {}  # encode_due
         self.controls = np.zeros(16)
         self.head = np.zeros(3, dtype=np.uint64)
+        self._rx: bytearray | None = None  # the caller's receive buffer (actuators_in), and its uint8 view
+        self._rx_u8 = np.zeros(0, dtype=np.uint8)
         self.absorb_only()  # compile (or load numba's cache) now, not in the first HIL step
         self.SST[:] = 0.0
+        decode_actuators(self._rx_u8, 0, self.f4, self.u4, self.controls, self.head)  # the same for a buffer
+        # the kernels' compiled overloads, called without numba's type dispatch (plant.direct_entry)
+        self._decode_rx = direct_entry(decode_actuators, (self._rx_u8, 0, self.f4, self.u4, self.controls, self.head))
+        self._encode = encode_step  # its overload once the first step has compiled it (encode_due)
 
     def actuators(self, data: bytes) -> tuple[int, int, int, list[float]] | None:
         """(time_usec, flags, mode, controls) of ``data`` when it is exactly one unsigned MAVLink 2
@@ -357,9 +365,55 @@ class LeanHilStep:
         h = self.head
         return int(h[0]), int(h[1]), int(h[2]), self.controls.tolist()
 
+    def actuators_in(self, buf: bytearray, n: int) -> tuple[int, int, int, list[float]] | None:
+        """``actuators(bytes(buf[:n]))`` without the copy: ``buf`` is a receive buffer the caller reuses."""
+        if buf is not self._rx:
+            self._rx, self._rx_u8 = buf, np.frombuffer(buf, dtype=np.uint8)
+        if not self._decode_rx(self._rx_u8, n, self.f4, self.u4, self.controls, self.head):
+            return None
+        self.conn.account_frame(n, buf[4], buf[5], buf[6], "HIL_ACTUATOR_CONTROLS")
+        h = self.head
+        return int(h[0]), int(h[1]), int(h[2]), self.controls.tolist()
+
     def absorb_only(self) -> None:
         """The step's sensor samples into the kept state, nothing framed (``safe_step``)."""
         absorb(self.SST, self.P.sout, self.P.acc)
+
+    def encode_due(self, t_us: int, due: list[int]) -> tuple[bytes, bool, int]:
+        """``encode`` of the step whose interval streams ``due`` (message ids, STREAM_IDS order) are due: the
+        longest prefix it packs; (bytes, gps sent, length of that prefix). The plan of each ``due`` seen
+        is kept (a run has a handful), so that a step fills nothing but the kernel's output."""
+        key = tuple(due)
+        plan = self._plans.get(key)
+        if plan is None:
+            k = 0
+            for mid in due:
+                if mid not in self.kinds:
+                    break
+                k += 1
+            kinds = [self.kinds[mid] for mid in due[:k]]
+            counts = [(_NAMES[x], self._rpm_frames if x == KIND_RAW_RPM else 1) for x in kinds]
+            plan = self._plans[key] = (np.array(kinds + [0] * (len(KIND_OF_MSG) - k), dtype=np.int64), k,
+                                       counts)
+        arr, k, counts = plan
+        mav, P, SST, st = self.conn.mav, self.P, self.SST, self.conn.statistics
+        args = (self.tx, t_us, self.epoch_us, mav.seq, arr, k, SST, P.sout, P.acc, P.X, P.M, self.H, self.pay,
+                self.f4, self.u4)
+        size = self._encode(*args)
+        if self._encode is encode_step:
+            self._encode = direct_entry(encode_step, args)
+        frames = int(SST[S_FRAMES])
+        mav.seq = (mav.seq + frames) & 0xFF
+        st.frames_out += frames
+        st.bytes_out += size
+        out = st.messages_out
+        out["HIL_SENSOR"] = out.get("HIL_SENSOR", 0) + 1
+        gps = SST[S_GPS_SENT] != 0.0
+        if gps:
+            out["HIL_GPS"] = out.get("HIL_GPS", 0) + 1
+        for name, c in counts:
+            out[name] = out.get(name, 0) + c
+        return self.tx[:size].tobytes(), gps, k
 
     def encode(self, t_us: int, kinds: list[int]) -> tuple[bytes, bool]:
         """This step's HIL_SENSOR, HIL_GPS (a new fix) and ``kinds`` streams as wire bytes; (bytes, gps sent)."""

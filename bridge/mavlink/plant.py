@@ -39,7 +39,7 @@ if JIT_ENABLED:
     from sim.motor import F_CURRENT_LIMITED, F_VOLTAGE_CLIPPED, M_CURRENT, M_SPEED, M_VOLTAGE
     from sim.sensors_kernel import O_N_GPS, O_N_IMU
 
-__all__ = ["CompiledPlant", "compiled_plant"]
+__all__ = ["CompiledPlant", "compiled_plant", "direct_entry"]
 
 
 class CompiledPlant:
@@ -58,7 +58,8 @@ class CompiledPlant:
 
         self.sim = sim
         wind = sim.wind
-        self._start_us: Callable[[], int | None] | None = None
+        self._start_us: Callable[[], int | None] | None = None  # asked until it answers (then _t0)
+        self._t0 = 0  # the wind clock's origin: 0, or the take-off once known
         if isinstance(wind, TakeoffClockWind):
             self._start_us = wind._start_us
             wind = wind.inner
@@ -92,6 +93,10 @@ class CompiledPlant:
         self.truth = tr
         self._args = P.args()
         self._call(0, -1)  # compile, or load numba's disk cache, now (not in the first HIL step)
+        # then the compiled overload itself, without numba's dispatch on 36 arguments' types each step
+        self._advance = direct_entry(plant_advance, (0, -1, 0, *self._args))
+        self._i_thrust, self._i_landed, self._i_crashed = PK.X_THRUST, PK.X_LANDED, PK.X_CRASHED
+        self._mu = self.MOT[MOT_U]  # the kernel's ESC inputs (a view)
 
     # ------------------------------------------------------------------ the Simulator's interface
     @property
@@ -122,7 +127,7 @@ class CompiledPlant:
         """``Simulator.set_actuators`` (clamping, idle, the law's reset on disarming), then into the kernel's inputs."""
         sim = self.sim
         sim.set_actuators(u, armed)
-        mu = self.MOT[MOT_U]
+        mu = self._mu
         su = sim._u
         for k in range(len(su)):
             mu[k] = su[k]
@@ -132,23 +137,26 @@ class CompiledPlant:
         phys = self._phys_us
         if duration_us % phys:
             raise ValueError(f"advance({duration_us}) is not a multiple of the physics period {phys} us")
-        steps = duration_us // phys
-        if self._start_us is not None:
-            s = self._start_us()
-            t0 = -1 if s is None else int(s)
+        start = self._start_us
+        if start is None:
+            t0 = self._t0
         else:
-            t0 = 0
-        if self.packed.ensure_noise(steps):
+            s = start()
+            if s is None:
+                t0 = -1
+            else:  # the take-off, once known, stays (TakeoffClockWind keeps its t0 the same way)
+                t0 = self._t0 = int(s)
+                self._start_us = None
+        if self.packed.ensure_noise(duration_us // phys):
             self._args = self.packed.args()
-        self._call(duration_us, t0)
-        self._t_us += duration_us
+        self._advance(duration_us, t0, 1 if self.sim._armed else 0, *self._args)
+        self._t_us = t = self._t_us + duration_us
         X, tr = self.X, self.truth
-        tr.t_us = self._t_us
-        tr.battery_voltage_V = float(self.bat[0])
-        tr.battery_current_A = float(self.bat[1])
-        tr.thrust_N = float(X[PK.X_THRUST])
-        tr.landed = X[PK.X_LANDED] != 0.0
-        if not self._crashed and X[PK.X_CRASHED] != 0.0:
+        tr.t_us = t
+        tr.battery_voltage_V, tr.battery_current_A = self.bat.tolist()[:2]
+        tr.thrust_N = float(X[self._i_thrust])
+        tr.landed = X[self._i_landed] != 0.0
+        if not self._crashed and X[self._i_crashed] != 0.0:
             self._crashed = True
             tr.crashed = True
             tr.crash_reason = PK.crash_reason(X, self.sim)
@@ -167,6 +175,21 @@ class CompiledPlant:
 
     def sensor_samples(self) -> list:
         return []
+
+
+def direct_entry(dispatcher: Any, args: tuple) -> Any:
+    """The compiled overload of numba ``dispatcher`` for ``args``' types, as a plain callable: the call then
+    skips numba's dispatch on the arguments' types (~1 us for plant_advance's 36). For a call site whose
+    arguments keep their types (the same arrays, or arrays of the same dtype and layout, and ints); the
+    dispatcher itself when it has no such overload yet (or numba is off)."""
+    if not JIT_ENABLED:
+        return dispatcher
+    import numba
+
+    try:
+        return dispatcher.overloads[tuple(numba.typeof(a) for a in args)].entry_point
+    except (KeyError, AttributeError, ValueError):
+        return dispatcher
 
 
 def compiled_plant(sim: Any) -> CompiledPlant | None:

@@ -47,6 +47,22 @@ the truth log after it). Measured against PX4 v1.15 lockstep (paper_px4,
 gated, 2 shared cores): the simulator's step 0.46-0.53 ms -> 0.16-0.19 ms,
 the run 2.9-3.3x -> 4.8-5.0x real time.
 
+The fast path. In the steady lockstep (unpaced, past the boot, one TCP peer,
+nothing held, pending or queued) the loop leaves the general turn for a tight
+one: one blocking receive of the autopilot's answer into a reused buffer
+(``TcpServer.recv_into``, at most 50 ms: ``stop`` is still checked at least
+that often), the step it grants (``HilSimulatorCore.step_on_answer``: the
+kernel's decode, the step, the frames), the send; only then the truth row and
+the checks the general turn makes before it waits (stop, duration, safing,
+the companion gate, the lockstep flag). Anything else (a timeout, a
+disconnect, a stale answer, a command, garbage) goes back to the general
+turn, as does every 20 ms of wall time, so that its poll sees a second
+client on the listener. The same steps, bytes and logs; only the companion
+gate is asked before the answer is read instead of after (nothing the
+simulator does changes in between). ``timing`` then counts
+``simulator_compute_s`` from the answer read (its decode included) to the
+step's sensors sent: the whole critical path but the kernel's wake-up.
+
 ``--hil`` listens on 127.0.0.1 unless another address is given; a
 non-loopback one prints a warning on stderr.
 
@@ -84,6 +100,8 @@ EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130  # quadlink's convention (bridge/cli.py): stopped by SIGINT/SIGTERM
 _IDLE_POLL_S = 0.05
 _MAX_LAG_S = 0.1
+_FAST_SLICE_S = 0.02  # the fast path hands back to the general loop's poll (the listener) this often
+_RECV_SIZE = 65536
 
 
 class Pacer:
@@ -202,6 +220,9 @@ class CompanionGate:
 
     def holding(self, t_us: int) -> bool:
         """True while the simulator at ``t_us`` must wait for the companion."""
+        latest = self.latest_us
+        if latest is not None and t_us - latest <= self.lag_us:
+            return False  # within the lag: a newer stamp cannot make it hold (read when one might)
         self._drain()
         return (self.latest_us is not None and t_us - self.latest_us > self.lag_us
                 and time.monotonic() - self._last_wall < self.release_s)
@@ -252,6 +273,12 @@ def serve_hil(
     step_us = core.config.step_us
     compute_s = answer_wait_s = overlapped_s = 0.0
     answered = 0
+    # the steady lockstep's fast path: unpaced, on a transport with a blocking receive
+    fast = pacer.speed == 0 and core.config.lockstep and hasattr(transport, "recv_into")
+    if fast:
+        fast_ready, recv_into, send = transport.fast_ready, transport.recv_into, transport.send
+        step_on_answer, statistics, monotonic = core.step_on_answer, core.statistics, time.monotonic
+        buf = bytearray(_RECV_SIZE)
     t_sent: float | None = None  # when the last step's sensors went out, until the answer makes us ready
     while True:
         if stop():
@@ -324,6 +351,33 @@ def serve_hil(
                 overlapped_s += time.monotonic() - t_sent
             step_pacer.stepped(step_us)
             waiting_said = None
+            if fast and core.actuator_seen:
+                # The steady lockstep (module docstring, "The fast path"): per step one blocking receive of
+                # the answer, the step it grants, the send; then, off the critical path, the truth row and
+                # what the general loop checks before it waits. Back to the general loop for anything else.
+                slice_end = t_sent + _FAST_SLICE_S
+                while True:
+                    if (stop() or (duration_us is not None and sim.t_us - t_start >= duration_us)
+                            or core.safing or not fast_ready() or t_sent >= slice_end
+                            or (not flag_warned and statistics.autopilot_lockstep_flag is False)
+                            or (gate is not None and gate.holding(sim.t_us))):
+                        break
+                    n = recv_into(buf)
+                    if not n:
+                        break  # nothing within 50 ms, or the autopilot left: the general loop's poll says
+                    t_in = monotonic()
+                    data = step_on_answer(buf, n)
+                    if data is None:  # no step (a stale answer, a command, garbage, half a frame): what
+                        send(core.data_to_send())  # it queued (an ACK) goes now, as the general turn sends it
+                        break
+                    send(data)
+                    answer_wait_s += t_in - t_sent
+                    answered += 1
+                    t_sent = monotonic()
+                    compute_s += t_sent - t_in
+                    if on_step is not None:
+                        on_step()
+                        overlapped_s += monotonic() - t_sent
             continue
         else:
             why = core.waiting_for

@@ -50,6 +50,16 @@ address that is not a loopback one.
 TCP_NODELAY is set on the client socket: in lockstep every step is a small
 request/response exchange, and Nagle's algorithm with delayed ACKs would add
 up to ~40 ms to each.
+
+The steady lockstep's fast path (``TcpServer.recv_into``, ``sim_server``):
+one blocking ``recv`` of the client into the caller's buffer, bounded by the
+socket's receive timeout (``SO_RCVTIMEO``, ``FAST_RECV_TIMEOUT_S``), instead of
+an epoll wait, an event list and a second syscall; ``fast_ready`` says when it
+may be used (a client, nothing held, pending or queued). The client socket is
+therefore blocking at the OS level, and every other read and write on it says
+``MSG_DONTWAIT``: nothing else ever blocks. The listener is not watched during
+such a receive; the owner goes back to ``poll`` within tens of milliseconds
+(``sim_server``), well inside ``restart_grace_s``.
 """
 
 from __future__ import annotations
@@ -58,6 +68,7 @@ import errno
 import ipaddress
 import selectors
 import socket
+import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -69,6 +80,10 @@ __all__ = ["Endpoint", "parse_endpoint", "TcpServer", "UdpEndpoint", "open_serve
 
 Event = tuple[str, Any]
 _RECV_SIZE = 65536
+_DONTWAIT = socket.MSG_DONTWAIT
+# the fast path's blocking receive returns (nothing) after this long: the caller checks its stop flag
+FAST_RECV_TIMEOUT_S = 0.05
+_RCVTIMEO = struct.pack("ll", 0, int(FAST_RECV_TIMEOUT_S * 1e6))  # struct timeval
 
 
 @dataclass(frozen=True)
@@ -168,6 +183,7 @@ class TcpServer:
         self._pending: list[Event] = []  # events produced inside send() (a disconnect), reported by poll()
         self._closed = False
         self._accepting = True
+        self._blocking_ok = False  # the client socket blocks (bounded by SO_RCVTIMEO) in recv_into
 
     @property
     def port(self) -> int:
@@ -222,16 +238,62 @@ class TcpServer:
     def send(self, data: bytes) -> None:
         if not data:
             return
-        if self._client is None:
+        sock = self._client
+        if sock is None:
             self.statistics.bytes_dropped += len(data)
             return
-        self._out += data
-        events: list[Event] = []
-        self._flush(events)
+        if not self._out:
+            # nothing queued (every lockstep step): straight to the socket, the rest queued
+            try:
+                n = sock.send(data, _DONTWAIT)
+            except (BlockingIOError, InterruptedError):
+                n = 0
+            except OSError as e:
+                if e.errno not in (errno.EAGAIN, errno.EWOULDBLOCK):
+                    self._drop_client(self._pending, f"send error: {e}")
+                    return
+                n = 0
+            self.statistics.bytes_sent += n
+            if n == len(data):
+                return
+            self._out += memoryview(data)[n:]
+            self._sel.modify(sock, selectors.EVENT_READ | selectors.EVENT_WRITE, "client")
+            self._want = selectors.EVENT_READ | selectors.EVENT_WRITE
+        else:
+            self._out += data
+            events: list[Event] = []
+            self._flush(events)
+            self._pending.extend(events)
         if len(self._out) > self.max_queued_bytes:
             self.statistics.overflow_disconnects += 1
-            self._drop_client(events, "peer stopped reading (send queue overflow)")
-        self._pending.extend(events)
+            self._drop_client(self._pending, "peer stopped reading (send queue overflow)")
+
+    def fast_ready(self) -> bool:
+        """Whether ``recv_into`` may serve now: a client, no newcomer held, no event pending, nothing queued."""
+        return (self._client is not None and self._held is None and not self._pending and not self._out
+                and self._blocking_ok)
+
+    def recv_into(self, buf: bytearray) -> int:
+        """One blocking receive from the client into ``buf`` (the steady lockstep's fast path; ``fast_ready``
+        first): the number of bytes read, 0 when none came within ``FAST_RECV_TIMEOUT_S`` or the client left
+        (its ``disconnected`` event then comes from the next ``poll``)."""
+        sock = self._client
+        if sock is None:
+            return 0
+        try:
+            n = sock.recv_into(buf)
+        except (BlockingIOError, InterruptedError):
+            return 0  # the receive timeout: nothing came
+        except OSError as e:
+            if e.errno in (errno.EAGAIN, errno.EWOULDBLOCK):
+                return 0
+            self._drop_client(self._pending, f"receive error: {e}")
+            return 0
+        if not n:
+            self._drop_client(self._pending, "peer closed the connection")
+            return 0
+        self.statistics.bytes_received += n
+        return n
 
     def close(self) -> None:
         if self._closed:
@@ -283,7 +345,14 @@ class TcpServer:
         events.append(("refused", addr))
 
     def _take(self, sock: socket.socket, addr: Any, events: list[Event]) -> None:
-        sock.setblocking(False)
+        # blocking for recv_into (bounded by SO_RCVTIMEO); every other call says MSG_DONTWAIT
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, _RCVTIMEO)
+            sock.setblocking(True)
+            self._blocking_ok = True
+        except OSError:  # no receive timeout: no blocking receive either
+            sock.setblocking(False)
+            self._blocking_ok = False
         try:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         except OSError:
@@ -339,7 +408,7 @@ class TcpServer:
         sock = self._client
         assert sock is not None
         try:
-            data = sock.recv(_RECV_SIZE)
+            data = sock.recv(_RECV_SIZE, _DONTWAIT)
         except (BlockingIOError, InterruptedError):
             return False
         except OSError as e:
@@ -358,7 +427,7 @@ class TcpServer:
             return
         while self._out:
             try:
-                n = sock.send(self._out)
+                n = sock.send(self._out, _DONTWAIT)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError as e:
