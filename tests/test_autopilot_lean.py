@@ -421,3 +421,142 @@ def test_a_link_without_lean_decoding_flies_the_same_step():
             out += [ap.data_to_send_hil(), ap.data_to_send(0)]
         outs.append((out, ap.statistics.as_dict()))
     assert outs[0] == outs[1] and outs[0][1]["setpoints_in"] > 50
+
+
+# ----------------------------------------------------------------------------- the per-step work, leaner
+def _two_sender_stream(rng: random.Random, n: int) -> bytes:
+    """The four lean HIL messages (some with MAVLink 2's truncated trailing zeros) from two senders, the
+    sender changing inside a run, with frames lost from each sender's sequence now and then."""
+    txs = [MavlinkConnection(1, 51), MavlinkConnection(7, 3)]
+    out = b""
+    for k in range(n):
+        tx = txs[rng.randrange(2)]
+        if rng.random() < 0.1:
+            tx.mav.seq = (tx.mav.seq + rng.randrange(1, 5)) & 0xFF  # frames lost
+        T = 1000 * (k + 1)
+        what = rng.randrange(4)
+        if what == 0:
+            out += tx.send(m.MAVLink_hil_sensor_message(T, *[rng.uniform(-3, 3) for _ in range(13)], 0, 0))
+        elif what == 1:
+            out += tx.send(m.MAVLink_hil_state_quaternion_message(T, [1.0, 0.0, 0.0, 0.0], 0, 0, 0, 473977420,
+                                                                  85455940, 488000, 0, 0, 0, 0, 0, 0, 0, 0))
+        elif what == 2:  # all-zero currents and index: the payload's tail is truncated on the wire
+            out += tx.send(MAVLink_esc_status_message(0, T, [3000, 0, 0, 0], [15.0, 0, 0, 0], [0.0] * 4))
+        else:
+            out += tx.send(m.MAVLink_odometry_message(T, 1, 12, 1.0, 2.0, 3.0, [1, 0, 0, 0], 0, 0, 0, 0, 0, 0,
+                                                      [0.0] * 21, [0.0] * 21, 0, 0, 100))
+    return out
+
+
+@pytest.mark.parametrize("damage", [False, True], ids=["clean", "hostile"])
+def test_the_lean_run_tracks_each_senders_sequence_as_the_decoder_does(damage):
+    rng = random.Random(21)
+    data = _two_sender_stream(rng, 1500)
+    if damage:
+        data = _damaged(data, rng)
+    full, lean = MavlinkConnection(1, 1), MavlinkConnection(1, 1)
+    lean.set_lean(decode=apm._HIL_LEAN, skip=apm._hil_skip_ids())
+    got_full, got_lean = [], []
+    pos = 0
+    while pos < len(data):
+        k = rng.randrange(1, 900)
+        for c in (full, lean):
+            c.receive_data(data[pos:pos + k])
+        pos += k
+        got_full += list(full.events())
+        got_lean += list(lean.events())
+    st = lean.statistics
+    assert full.statistics.as_dict() == st.as_dict()
+    assert st.drops > 50 and st.frames_in > (0 if damage else 1400)  # gaps were counted, per sender
+    assert len(got_full) == len(got_lean)
+    for a, b in zip(got_full, got_lean):
+        assert type(b) is tuple and b[0] == a.get_msgId() and _same(b[1], _payload(a))
+        assert b[2:] == (a.get_srcSystem(), a.get_srcComponent())
+
+
+def test_small_arrays_filled_in_place_hold_numpys_doubles():
+    """struct.pack_into, as the estimator and the mock fill their rotation, twist, estimate and output
+    buffers, stores exactly what ``a[:] = (...)`` stores (signed zeros, infinities, NaN, subnormals, ints),
+    and struct.unpack_from reads back what ``.tolist()`` gives."""
+    from bridge.mavlink import estimator as em
+
+    rng = np.random.default_rng(4)
+    special = [0.0, -0.0, float("inf"), -float("inf"), float("nan"), 5e-324, -2.2e-308, 1.7976931348623157e308, 3]
+    for k in range(300):
+        for put, n in ((em._PUT3, 3), (em._PUT9, 9), (em._PUT16, 16), (apm._PUT4, 4)):
+            vals = [float(x) for x in rng.normal(0.0, 10.0 ** rng.integers(-300, 300), n)]
+            for j in range(n):
+                if rng.random() < 0.2:
+                    vals[j] = special[int(rng.integers(len(special)))]
+            a, b = np.full(n, 7.0), np.full(n, 7.0)
+            a[:] = tuple(vals)
+            put(b, 0, *vals)
+            assert a.tobytes() == b.tobytes(), vals
+            get = {3: apm._GET3, 4: apm._GET4, 16: apm._GET16}.get(n)
+            if get is not None:  # read back as the mock reads its own buffers: .tolist()'s floats
+                assert repr(get(a)) == repr(tuple(a.tolist()))
+                assert repr(em._GET3(a[:3])) == repr(tuple(a[:3].tolist()))
+    R = np.empty((3, 3))
+    em._PUT9(R, 0, *range(9))
+    assert R.tolist() == [[0.0, 1.0, 2.0], [3.0, 4.0, 5.0], [6.0, 7.0, 8.0]]  # row-major, as R.reshape(9)[:]
+
+
+def _fill_estimate(e, rng: np.random.Generator, k: int) -> None:
+    """A random estimate (unit quaternion of either sign, gimbal lock now and then, signed zeros)."""
+    q = rng.normal(size=4)
+    if k % 7 == 0:
+        q = np.array([1.0, 0.0, 1.0, 0.0]) * rng.choice([-1.0, 1.0])  # pitch at +-90 deg: asin's clip
+    elif k % 11 == 0:
+        q = np.array([0.0, 0.0, 0.0, 1.0])  # w + z and w - z of opposite signs about zero
+    q = q / np.linalg.norm(q)
+    e.quaternion[:] = q
+    e.position_m[:] = rng.normal(0.0, 30.0, 3)
+    e.velocity_m_s[:] = rng.normal(0.0, 3.0, 3) if k % 5 else (-0.0, 0.0, -0.0)
+    e.body_rates_rad_s[:] = rng.normal(0.0, 1.0, 3) if k % 3 else (0.0, -0.0, 0.0)
+
+
+def test_the_slower_streams_fields_on_floats_are_the_numpy_formulations():
+    """ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED, GLOBAL_POSITION_INT (and the Euler angles the
+    others use) from float arithmetic: units' frame conversions and sim.frames.quat_to_euler on arrays gave
+    these very values (repr: signed zeros too)."""
+    ap = _bench_autopilot()
+    rng = np.random.default_rng(12)
+    cm = units.m_s_to_cm_s
+    for k in range(2000):
+        e = ap.estimate
+        _fill_estimate(e, rng, k)
+        tb = ap._time_boot_ms()
+        q = units.q_ned_frd_from_q_enu_flu(e.quaternion)
+        eul = quat_to_euler(q)
+        w = units.flu_to_frd(e.body_rates_rad_s)
+        p, v = units.enu_to_ned(e.position_m), units.enu_to_ned(e.velocity_m_s)
+        assert repr(ap._euler_ned()) == repr((float(eul[0]), float(eul[1]), float(eul[2])))
+        assert repr(ap._attitude_fields(0)) == repr((tb, *(float(x) for x in eul), *(float(x) for x in w)))
+        assert repr(ap._attitude_quaternion_fields(0)) == repr(
+            (tb, *(float(x) for x in q), *(float(x) for x in w), 0.0, 0.0, 0.0, 0.0))
+        assert repr(ap._local_position_fields(0)) == repr((tb, *(float(x) for x in p), *(float(x) for x in v)))
+        lat, lon, alt = ap.estimator.geodetic(e.position_m)
+        hdg = int(round(math.degrees(float(eul[2])) * 100.0)) % 36000
+        assert ap._global_position_fields(0) == (
+            tb, units.deg_to_degE7(lat), units.deg_to_degE7(lon), units.m_to_mm(alt), units.m_to_mm(ap._height()),
+            cm(float(v[0])), cm(float(v[1])), cm(float(v[2])), hdg)
+
+
+def test_odometry_from_the_estimators_buffer_is_odometry_from_its_vectors():
+    """_odometry_values reads the ground truth's estimate as one buffer; an estimate of separate vectors
+    (another estimator's) gives the same ODOMETRY, and both are the numpy formulation's."""
+    from bridge.mavlink.estimator import StateEstimate
+
+    ap = _bench_autopilot()
+    assert ap.estimate.position_m.base is ap.estimator._est16
+    rng = np.random.default_rng(13)
+    for k in range(500):
+        e = ap.estimate
+        _fill_estimate(e, rng, k)
+        one = ap._odometry_values()
+        ap.estimate = StateEstimate(position_m=e.position_m.copy(), velocity_m_s=e.velocity_m_s.copy(),
+                                    quaternion=e.quaternion.copy(), euler_rad=e.euler_rad.copy(),
+                                    body_rates_rad_s=e.body_rates_rad_s.copy(), attitude_valid=True,
+                                    position_valid=True)
+        assert repr(ap._odometry_values()) == repr(one) == repr(_odometry_values_numpy(e))
+        ap.estimate = e

@@ -161,7 +161,7 @@ from typing import Any, Literal
 import numpy as np
 
 from controllers.types import FlatReference, FrameMeasurement
-from sim.frames import quat_to_euler, wrap_angle
+from sim.frames import wrap_angle
 from sim.params import VehicleParams
 
 from . import units
@@ -283,6 +283,12 @@ _EXTENDED_SYS_STATE = m.MAVLink_extended_sys_state_message
 _HIL_ACTUATOR_CONTROLS = m.MAVLink_hil_actuator_controls_message
 _FRAME_LOCAL_NED, _FRAME_BODY_FRD = m.MAV_FRAME_LOCAL_NED, m.MAV_FRAME_BODY_FRD
 _S_HALF = math.sqrt(0.5)  # units._swap_quat's s
+# (estimator._PUT9's in-place fill of a float64 array)
+_PUT3, _PUT4, _PUT9 = struct.Struct("3d").pack_into, struct.Struct("4d").pack_into, struct.Struct("9d").pack_into
+# ... and read back from float64 arrays of our own (struct is at work every step anyway; numpy's tolist
+# path would be one more to bring into the cache each step): the same floats as .tolist()
+_GET3, _GET4 = struct.Struct("3d").unpack_from, struct.Struct("4d").unpack_from
+_GET16 = struct.Struct("16d").unpack_from
 # ODOMETRY's wire layout (<Qfff4fffffff21f21fBBBBb) in two parts: what changes every step, the rest
 _ODOMETRY_HEAD = struct.Struct("<Q13f")
 _ODOMETRY_TAIL = struct.Struct("<21f21fBBBBb")
@@ -296,6 +302,7 @@ _HIL_AC_HEAD = struct.Struct("<QQ4f")
 _HIL_AC_TAIL = {mode: bytes(48) + bytes((mode,)) for mode in (_MODE_DISARMED, _MODE_ARMED)}
 assert _HIL_AC_HEAD.size + 49 == _HIL_ACTUATOR_CONTROLS.unpacker.size
 _ID_EXTENDED_SYS_STATE = _EXTENDED_SYS_STATE.id
+_ESC_PACK, _ESC_CRC_EXTRA = MAVLink_esc_status_message.unpacker.pack, MAVLink_esc_status_message.crc_extra
 _EXT_STATE_PAYLOAD = {code: _EXTENDED_SYS_STATE.unpacker.pack(m.MAV_VTOL_STATE_UNDEFINED, code)
                       for code in range(5)}  # MAV_LANDED_STATE 0..4
 _DEFAULT_STEP_US = 4000  # PX4 SITL's 250 Hz, until the simulator's own step is known
@@ -701,8 +708,12 @@ class MockAutopilot:
             t = min(t, self._wait_deadline_us)
             if self._wait_gate:
                 t = min(t, self._next_gate_odometry_us)
-        if not self._sim_running(self._next_idle_status_us):
-            t = min(t, self._next_idle_status_us)
+        # (_sim_running(self._next_idle_status_us), inline: the server asks after every event)
+        idle = self._next_idle_status_us
+        last = self._last_cycle_host_us
+        if (not self._hil_connected or last is None
+                or (self._wait_T is None and idle - last >= 2 * self.config.idle_status_interval_us)):
+            t = min(t, idle)
         return t
 
     def handle_timer(self, now_us: int) -> None:
@@ -1037,8 +1048,8 @@ class MockAutopilot:
             uu[:] = 0.0
             u0 = u1 = u2 = u3 = 0.0
         elif type(u) is tuple:  # four floats (_mix_actuator)
-            uu[:] = u
             u0, u1, u2, u3 = u
+            _PUT4(uu, 0, u0, u1, u2, u3)  # uu[:] = u
         else:
             uu[:] = u
             u0, u1, u2, u3 = uu.tolist()
@@ -1150,10 +1161,15 @@ class MockAutopilot:
             self._landed_since = None
             return
         lim = self._limits
-        v0, v1, v2 = self.estimate.velocity_m_s.tolist()
+        est = self.estimate
+        buf = getattr(self.estimator, "_est16", None)
+        if buf is not None and est.position_m.base is buf:  # (the ground truth's own float64 buffer)
+            v0, v1, v2 = _GET3(est.velocity_m_s)
+        else:
+            v0, v1, v2 = est.velocity_m_s.tolist()
         vertical = abs(v2) > lim.max_climb
         horizontal = math.hypot(v0, v1) > lim.xy_vel_max
-        u0, u1, u2, u3 = self._u.tolist()
+        u0, u1, u2, u3 = _GET4(self._u)
         low_throttle = (((u0 + u1) + u2) + u3) / 4 <= lim.low_throttle  # numpy's mean of 4, bit for bit
         hit_ground = self.mode == "LAND" and not vertical
         contact = (low_throttle or hit_ground) and not horizontal and not vertical
@@ -1759,27 +1775,39 @@ class MockAutopilot:
         return m.MAVLink_gps_raw_int_message(t, g.fix_type, g.lat, g.lon, g.alt, g.eph, g.epv, g.vel, g.cog,
                                              g.satellites_visible, g.alt, h_acc, v_acc, 0, 0, 0)
 
+    def _q_ned_frd(self) -> tuple[float, float, float, float]:
+        """The estimate's attitude as body FRD -> world NED: units.q_ned_frd_from_q_enu_flu on floats."""
+        qw, qx, qy, qz = self.estimate.quaternion.tolist()
+        s = _S_HALF
+        w, x, y, z = s * (qw + qz), s * (qx + qy), s * (qx - qy), s * (qw - qz)
+        if w < 0.0:
+            return -w, -x, -y, -z
+        return w, x, y, z
+
     def _euler_ned(self) -> tuple[float, float, float]:
-        # ZYX Euler of the NED/FRD attitude: roll = phi, pitch = -theta, yaw = pi/2 - psi (wrapped)
-        q = units.q_ned_frd_from_q_enu_flu(self.estimate.quaternion)
-        e = quat_to_euler(q)
-        return float(e[0]), float(e[1]), float(e[2])
+        # ZYX Euler of the NED/FRD attitude: roll = phi, pitch = -theta, yaw = pi/2 - psi (wrapped);
+        # sim.frames.quat_to_euler on floats (the same operations)
+        w, x, y, z = self._q_ned_frd()
+        sn = 2 * (w * y - z * x)
+        return (math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)),
+                math.asin(1.0 if sn > 1.0 else (-1.0 if sn < -1.0 else sn)),
+                math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
 
     # The 30-100 Hz streams: their fields in wire order (arrays spread), packed by the _FAST_STREAMS packers
-    # (core.send_fields) or given to the message class by _msg_* (REQUEST_MESSAGE): the same bytes.
+    # (core.send_fields) or given to the message class by _msg_* (REQUEST_MESSAGE): the same bytes. On
+    # floats: units.flu_to_frd / enu_to_ned are sign flips and swaps.
     def _attitude_fields(self, t: int) -> tuple | None:
         r, p, y = self._euler_ned()
-        w = units.flu_to_frd(self.estimate.body_rates_rad_s)
-        return (self._time_boot_ms(), r, p, y, float(w[0]), float(w[1]), float(w[2]))
+        w0, w1, w2 = self.estimate.body_rates_rad_s.tolist()
+        return (self._time_boot_ms(), r, p, y, w0, -w1, -w2)
 
     def _msg_attitude(self, t: int) -> Any:
         return m.MAVLink_attitude_message(*self._attitude_fields(t))  # type: ignore[misc]
 
     def _attitude_quaternion_fields(self, t: int) -> tuple | None:
-        q = units.q_ned_frd_from_q_enu_flu(self.estimate.quaternion)
-        w = units.flu_to_frd(self.estimate.body_rates_rad_s)
-        return (self._time_boot_ms(), float(q[0]), float(q[1]), float(q[2]), float(q[3]), float(w[0]),
-                float(w[1]), float(w[2]), 0.0, 0.0, 0.0, 0.0)
+        q0, q1, q2, q3 = self._q_ned_frd()
+        w0, w1, w2 = self.estimate.body_rates_rad_s.tolist()
+        return (self._time_boot_ms(), q0, q1, q2, q3, w0, -w1, -w2, 0.0, 0.0, 0.0, 0.0)
 
     def _msg_attitude_quaternion(self, t: int) -> Any:
         f = self._attitude_quaternion_fields(t)
@@ -1789,9 +1817,9 @@ class MockAutopilot:
         est = self.estimate
         if not est.position_valid:
             return None
-        p = units.enu_to_ned(est.position_m)
-        v = units.enu_to_ned(est.velocity_m_s)
-        return (self._time_boot_ms(), float(p[0]), float(p[1]), float(p[2]), float(v[0]), float(v[1]), float(v[2]))
+        p0, p1, p2 = est.position_m.tolist()
+        v0, v1, v2 = est.velocity_m_s.tolist()
+        return (self._time_boot_ms(), p1, p0, -p2, v1, v0, -v2)
 
     def _msg_local_position(self, t: int) -> Any:
         f = self._local_position_fields(t)
@@ -1803,12 +1831,12 @@ class MockAutopilot:
             return None
         lat, lon, alt = self.estimator.geodetic(est.position_m)
         rel = self._height()
-        v = units.enu_to_ned(est.velocity_m_s)
+        v0, v1, v2 = est.velocity_m_s.tolist()
         _, _, yaw = self._euler_ned()
         hdg = int(round(math.degrees(yaw) * 100.0)) % 36000
         cm = units.m_s_to_cm_s
         return (self._time_boot_ms(), units.deg_to_degE7(lat), units.deg_to_degE7(lon), units.m_to_mm(alt),
-                units.m_to_mm(rel), cm(float(v[0])), cm(float(v[1])), cm(float(v[2])), hdg)
+                units.m_to_mm(rel), cm(v1), cm(v0), cm(-v2), hdg)
 
     def _msg_global_position(self, t: int) -> Any:
         f = self._global_position_fields(t)
@@ -1877,20 +1905,25 @@ class MockAutopilot:
             return None
         # on floats, the operations of units.enu_to_ned / q_ned_frd_from_q_enu_flu / flu_to_frd and
         # sim.frames.quat_to_rotation; the body twist is numpy's R.T @ v (OpenBLAS's rounding)
-        px, py, pz = est.position_m.tolist()
-        qw, qx, qy, qz = est.quaternion.tolist()
+        buf = getattr(self.estimator, "_est16", None)
+        if buf is not None and est.position_m.base is buf:  # the ground truth's estimate: one buffer, one read
+            px, py, pz, vx, vy, vz, qw, qx, qy, qz, _e0, _e1, _e2, r0, r1, r2 = _GET16(buf)
+        else:
+            px, py, pz = est.position_m.tolist()
+            vx, vy, vz = est.velocity_m_s.tolist()
+            qw, qx, qy, qz = est.quaternion.tolist()
+            r0, r1, r2 = est.body_rates_rad_s.tolist()
         s = _S_HALF
         w, x, y, z = s * (qw + qz), s * (qx + qy), s * (qx - qy), s * (qw - qz)
         if w < 0.0:
             w, x, y, z = -w, -x, -y, -z
-        self._R9[:] = (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-                       2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-                       2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))  # FRD -> NED
-        vx, vy, vz = est.velocity_m_s.tolist()
+        # (filled in place as the estimator fills its own: the doubles of ``a[:] = (...)``)
+        _PUT9(self._R9, 0, 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+              2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+              2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))  # FRD -> NED
         v = self._v3
-        v[:] = (vy, vx, -vz)
-        b0, b1, b2 = np.dot(self._RT, v).tolist()  # R.T @ v (the same BLAS gemv on the same transposed view)
-        r0, r1, r2 = est.body_rates_rad_s.tolist()
+        _PUT3(v, 0, vy, vx, -vz)
+        b0, b1, b2 = _GET3(np.dot(self._RT, v))  # R.T @ v (the same BLAS gemv on the same transposed view)
         return (py, px, -pz, w, x, y, z, b0, b1, b2, r0, -r1, -r2)
 
     def _odometry_estimator_type(self) -> int:
@@ -1927,8 +1960,12 @@ class MockAutopilot:
         e = self._esc
         if e is None:
             return False
-        ln.send_fields(MAVLink_esc_status_message, t, e[1], e[2], e[3], e[4], e[5], e[6], e[7], e[8],
-                       e[9], e[10], e[11], e[12], 0)
+        # send_fields(MAVLink_esc_status_message, t, *e[1:13], 0) without its two calls: the same bytes
+        try:
+            payload = _ESC_PACK(t, e[1], e[2], e[3], e[4], e[5], e[6], e[7], e[8], e[9], e[10], e[11], e[12], 0)
+        except struct.error as ex:
+            raise MavlinkLocalError(f"cannot pack ESC_STATUS: {ex}") from ex
+        ln.out.append(ln.conn.send_payload(MAVLINK_MSG_ID_ESC_STATUS, _ESC_CRC_EXTRA, payload, "ESC_STATUS"))
         return True
 
     def _fast_extended_sys_state(self, ln: _ApiLink, t: int) -> bool:

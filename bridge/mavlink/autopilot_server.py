@@ -598,7 +598,9 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
         for sig in (signal.SIGINT, signal.SIGTERM):
             old[sig] = signal.signal(sig, lambda *_: stop_flag.set())
     try:
-        result = serve_autopilot(core, hil, links, stop=lambda: stop_flag.is_set() or (stop is not None and stop()),
+        # (the flag's own method when there is no other condition: the loop asks every iteration)
+        stop_now = stop_flag.is_set if stop is None else (lambda: stop_flag.is_set() or stop())
+        result = serve_autopilot(core, hil, links, stop=stop_now,
                                  log=say, on_statustext=None if args.quiet else (lambda _s, text: say(text)),
                                  bind_host=bind)
     except OSError as e:

@@ -546,6 +546,18 @@ class MavlinkConnection:
         if not data:
             return
         self.statistics.bytes_in += len(data)
+        lean = self._lean
+        if lean is not None and type(data) is bytes and not self._buf and self.signing is None:
+            # set_lean, nothing pending: the lean run straight on the chunk (no copy into the buffer); only
+            # what it does not take is buffered and parsed as always (from that frame on, the same work)
+            try:
+                i = self._lean_run(data, len(data), lean)
+            except Exception:  # pragma: no cover - defensive: a parser bug must not kill the link
+                self.statistics.decode_errors += 1
+                return
+            if i == len(data):
+                return
+            data = data[i:]
         self._buf += data
         try:
             self._parse()
@@ -562,6 +574,16 @@ class MavlinkConnection:
         self.statistics.bytes_in += len(data)
         if not data:
             return
+        lean = self._lean
+        if lean is not None and type(data) is bytes and self.signing is None:
+            try:  # (receive_data's lean run straight on the datagram)
+                i = self._lean_run(data, len(data), lean)
+            except Exception:  # pragma: no cover - defensive: a parser bug must not kill the link
+                self.statistics.decode_errors += 1
+                return
+            if i == len(data):
+                return
+            data = data[i:]
         self._buf += data
         try:
             self._parse(final=True)
@@ -613,52 +635,20 @@ class MavlinkConnection:
     def _parse(self, final: bool = False) -> None:
         """Frame what is buffered. ``final``: no more bytes will follow (the end of a datagram), so a
         frame start whose frame does not fit is rejected (``bad_length``) and the scan goes on."""
-        buf, st = self._buf, self.statistics
-        search, crc16, infos = _CANDIDATE.search, _mcrf4xx, self._info
-        signing = self.signing
-        lean = self._lean
+        buf = self._buf
         n = len(buf)
         i = 0
-        candidates = crc_bytes = garbage = bad_length = unknown = bad_crc = 0
+        lean = self._lean
+        signing = self.signing
         if lean is not None and signing is None:
-            # set_lean's fast run: whole unsigned MAVLink 2 frames of lean ids back to back (a HIL step),
-            # each checked and counted exactly as the loop below does (count_frame_in, inlined here with
-            # the peer's last sequence number kept in a local over the run); the first byte that is anything
-            # else (garbage, a cut-off or bad frame, another id, a signed frame) goes to that loop
-            last_seq, mi, events = self._last_seq, st.messages_in, self._events
-            header, crc_at = _HEADER_V2_STRUCT.unpack_from, _CRC_STRUCT.unpack_from
-            frames = 0
-            key = seq0 = None  # the (system, component) of the run's last frame, and its sequence number
-            while n - i > 12:
-                stx, plen, iflags, _c, seq, sysid, compid, lo, hi = header(buf, i)
-                spec = lean.get(lo | (hi << 16))
-                if stx != _STX_V2 or iflags or not plen or spec is None or plen > spec[2]:
-                    break
-                crc_end = i + 10 + plen
-                if crc_end + 2 > n or crc_at(buf, crc_end)[0] != crc16(spec[5], crc16(buf[i + 1:crc_end], 0xFFFF)):
-                    break
-                frames += 1
-                crc_bytes += 10 + plen
-                name = spec[3]
-                mi[name] = mi.get(name, 0) + 1
-                if key is None or key[0] != sysid or key[1] != compid:
-                    if key is not None:
-                        last_seq[key] = seq0
-                    key = (sysid, compid)
-                    seq0 = last_seq.get(key)
-                if seq0 is not None:
-                    gap = (seq - seq0 - 1) & 0xFF
-                    if gap and gap != 255:
-                        st.drops += gap
-                seq0 = seq
-                if spec[4]:
-                    events.append((lo | (hi << 16), spec[0](buf, i + 10) if plen == spec[2] else
-                                   spec[1](bytes(buf[i + 10:crc_end]) + bytes(spec[2] - plen)), sysid, compid))
-                i = crc_end + 2
-            if key is not None:
-                last_seq[key] = seq0
-            candidates += frames
-            st.frames_in += frames
+            i = self._lean_run(buf, n, lean)
+            if i == n:  # (the usual: the whole chunk was such frames, counted there; nothing else to count)
+                if i:
+                    buf.clear()
+                return
+        st = self.statistics
+        search, crc16, infos = _CANDIDATE.search, _mcrf4xx, self._info
+        candidates = crc_bytes = garbage = bad_length = unknown = bad_crc = 0
         while i < n:
             b = buf[i]
             avail = n - i
@@ -756,6 +746,56 @@ class MavlinkConnection:
         st.bad_crc += bad_crc
         if i:
             del buf[:i]
+
+    def _lean_run(self, buf: bytes | bytearray, n: int, lean: dict[int, tuple]) -> int:
+        """set_lean's fast run: whole unsigned MAVLink 2 frames of lean ids back to back from buf[0] (a HIL
+        step; the buffer, or a chunk received while nothing is pending), each checked and counted exactly
+        as _parse's loop does (count_frame_in, inlined with the peer's last sequence number kept in a local
+        over the run; candidates, crc_bytes and frames_in added here); the offset of the first byte that is
+        anything else (garbage, a cut-off or bad frame, another id, a signed frame), which _parse's loop
+        then takes."""
+        st = self.statistics
+        last_seq, mi, events = self._last_seq, st.messages_in, self._events
+        header, crc16 = _HEADER_V2_STRUCT.unpack_from, _mcrf4xx
+        i = frames = crc_bytes = 0
+        key = seq0 = None  # the (system, component) of the run's last frame, and its sequence number
+        sys0 = comp0 = -1
+        while n - i > 12:
+            stx, plen, iflags, _c, seq, sysid, compid, lo, hi = header(buf, i)
+            mid = lo | (hi << 16)
+            spec = lean.get(mid)
+            if stx != 0xFD or iflags or not plen or spec is None or plen > spec[2]:
+                break
+            crc_end = i + 10 + plen
+            if crc_end + 2 > n or (buf[crc_end] | (buf[crc_end + 1] << 8)) != crc16(spec[5], crc16(
+                    buf[i + 1:crc_end], 0xFFFF)):
+                break
+            frames += 1
+            crc_bytes += 10 + plen
+            name = spec[3]
+            mi[name] = mi.get(name, 0) + 1
+            if sysid != sys0 or compid != comp0:
+                if key is not None:
+                    last_seq[key] = seq0
+                key = (sysid, compid)
+                sys0, comp0 = sysid, compid
+                seq0 = last_seq.get(key)
+            if seq0 is not None:
+                gap = (seq - seq0 - 1) & 0xFF
+                if gap and gap != 255:
+                    st.drops += gap
+            seq0 = seq
+            if spec[4]:
+                size = spec[2]
+                events.append((mid, spec[0](buf, i + 10) if plen == size else
+                               spec[1](bytes(buf[i + 10:crc_end]) + bytes(size - plen)), sysid, compid))
+            i = crc_end + 2
+        if frames:
+            last_seq[key] = seq0
+            st.candidates += frames
+            st.crc_bytes += crc_bytes
+            st.frames_in += frames
+        return i
 
     def _decode(self, buf: bytearray, i: int, hlen: int, plen: int, flen: int, msgid: int) -> Any:
         """pymavlink's ``MAVLink.decode`` of the checked frame ``buf[i:i + flen]``, without what the parser

@@ -38,6 +38,7 @@ in the autopilot's telemetry. Everything here is internal frames and SI
 from __future__ import annotations
 
 import math
+import struct
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -275,6 +276,10 @@ def _odometry_fields(msg: Any) -> tuple:
 
 _S_HALF = math.sqrt(0.5)  # units._swap_quat's s
 _dot = np.dot
+# Filling the small float64 arrays in place from floats: struct.pack_into writes the same doubles as
+# ``a[:] = (...)`` (native layout, a bit copy of each float) without numpy's sequence conversion
+_PUT3, _PUT9, _PUT16 = struct.Struct("3d").pack_into, struct.Struct("9d").pack_into, struct.Struct("16d").pack_into
+_GET3 = struct.Struct("3d").unpack_from  # (a product's float64 result read back: the floats of .tolist())
 _radians = math.radians
 _G0 = units.G0_M_S2
 _BODY_FRD = 12  # MAV_FRAME_BODY_FRD
@@ -413,12 +418,12 @@ class GroundTruthEstimator(Estimator):
         t = int(f[0])
         if f[57] == _BODY_FRD:  # twist in body axes -> NED (quat_to_rotation(q) @ v, numpy's product)
             w, x, y, z = float(f[4]), float(f[5]), float(f[6]), float(f[7])
-            self._R9[:] = (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-                           2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-                           2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
+            _PUT9(self._R, 0, 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+                  2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+                  2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))
             v = self._v
-            v[:] = (f[8], f[9], f[10])
-            v0, v1, v2 = _dot(self._R, v).tolist()  # (np.dot and @ are the same BLAS gemv here)
+            _PUT3(v, 0, f[8], f[9], f[10])
+            v0, v1, v2 = _GET3(_dot(self._R, v))  # (np.dot and @ are the same BLAS gemv here)
         else:
             v0, v1, v2 = float(f[8]), float(f[9]), float(f[10])
         px, py, pz = float(f[2]), float(f[1]), -float(f[3])  # units.ned_to_enu
@@ -495,7 +500,7 @@ class GroundTruthEstimator(Estimator):
         r0, r1, r2 = rates
         buf = self._est16
         if est.position_m.base is buf:  # (the estimate's own buffer, as _new_estimate made it)
-            buf[:] = (p0, p1, p2, v0, v1, v2, w, x, y, z, phi, theta, psi, r0, r1, r2)
+            _PUT16(buf, 0, p0, p1, p2, v0, v1, v2, w, x, y, z, phi, theta, psi, r0, r1, r2)
         else:
             est.position_m[:] = pos
             est.velocity_m_s[:] = vel
