@@ -546,18 +546,10 @@ class MavlinkConnection:
         if not data:
             return
         self.statistics.bytes_in += len(data)
-        lean = self._lean
-        if lean is not None and type(data) is bytes and not self._buf and self.signing is None:
-            # set_lean, nothing pending: the lean run straight on the chunk (no copy into the buffer); only
-            # what it does not take is buffered and parsed as always (from that frame on, the same work)
-            try:
-                i = self._lean_run(data, len(data), lean)
-            except Exception:  # pragma: no cover - defensive: a parser bug must not kill the link
-                self.statistics.decode_errors += 1
+        if self._lean is not None and type(data) is bytes and not self._buf and self.signing is None:
+            data = self._lean_chunk(data)
+            if not data:
                 return
-            if i == len(data):
-                return
-            data = data[i:]
         self._buf += data
         try:
             self._parse()
@@ -574,22 +566,27 @@ class MavlinkConnection:
         self.statistics.bytes_in += len(data)
         if not data:
             return
-        lean = self._lean
-        if lean is not None and type(data) is bytes and self.signing is None:
-            try:  # (receive_data's lean run straight on the datagram)
-                i = self._lean_run(data, len(data), lean)
-            except Exception:  # pragma: no cover - defensive: a parser bug must not kill the link
-                self.statistics.decode_errors += 1
+        if self._lean is not None and type(data) is bytes and self.signing is None:
+            data = self._lean_chunk(data)
+            if not data:
                 return
-            if i == len(data):
-                return
-            data = data[i:]
         self._buf += data
         try:
             self._parse(final=True)
         except Exception:  # pragma: no cover - defensive: a parser bug must not kill the link
             self.statistics.decode_errors += 1
         self._buf.clear()
+
+    def _lean_chunk(self, data: bytes) -> bytes:
+        """set_lean with nothing pending: the lean run straight on a received chunk (no copy into the
+        buffer); what it leaves, for the buffer and the parser as always (from that frame on, the same
+        work). Empty when the run took it all (or failed: counted as a decode error)."""
+        try:
+            i = self._lean_run(data, len(data), self._lean)
+        except Exception:  # pragma: no cover - defensive: a parser bug must not kill the link
+            self.statistics.decode_errors += 1
+            return b""
+        return data[i:] if i else data
 
     def next_event(self) -> Any | None:
         """The oldest decoded message, or None when there is none."""
