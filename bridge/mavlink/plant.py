@@ -149,6 +149,8 @@ class CompiledPlant:
                 self._start_us = None
         if self.packed.ensure_noise(duration_us // phys):
             self._args = self.packed.args()
+            # new noise buffers: the overload is looked up again for their types (the dispatcher if none)
+            self._advance = direct_entry(plant_advance, (0, -1, 0, *self._args))
         self._advance(duration_us, t0, 1 if self.sim._armed else 0, *self._args)
         self._t_us = t = self._t_us + duration_us
         X, tr = self.X, self.truth
