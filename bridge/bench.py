@@ -692,7 +692,10 @@ def whole_run(scenario_path: str, rounds: int) -> dict[str, Any]:
                 if kind == "no_figures":
                     cmd.append("--no-figures")
                 t0 = time.perf_counter()
-                proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+                try:
+                    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+                except subprocess.TimeoutExpired:  # reported, not fatal: the bench's other figures stand
+                    return {**out, "status": "failed", "error": f"{' '.join(cmd[2:])}: no exit within 300 s"}
                 wall = time.perf_counter() - t0
                 try:
                     with open(os.path.join(run_dir, "summary.json"), encoding="utf-8") as f:

@@ -46,7 +46,8 @@ from .compiled_plant import (DELTA_SIZE, MOT_CURRENT_REF, MOT_OMEGA_REF, MOT_U, 
 refresh_cache_on_change(__file__, (
     "controllers/outer_loop_kernel.py", "controllers/outer_loop.py", "controllers/differentiators.py",
     "controllers/estimators.py", "controllers/allocation.py", "controllers/px4_pid_kernel.py",
-    "controllers/px4_pid.py", "controllers/px4_mixer.py", "controllers/reference_kernel.py",
+    "controllers/px4_pid.py", "controllers/px4_mixer.py", "controllers/px4_mixer_kernel.py", "sim/exact_math.py",
+    "controllers/reference_kernel.py",
     "controllers/reference.py", "controllers/kernel_layout.py", "controllers/motor_loop.py",
     "bridge/compiled_plant.py", "sim/plant_kernel.py", "sim/motor.py", "sim/sensors_kernel.py", "sim/sensors.py",
     "sim/wind_kernel.py", "sim/wind.py"))

@@ -33,11 +33,13 @@ def kernel(fn: F) -> F:
 def refresh_cache_on_change(kernel_file: str, dependencies: tuple[str, ...]) -> None:
     """Invalidate ``kernel_file``'s numba cache when a file its kernels compile in has changed.
 
-    numba keys a cached kernel on its own source file's stamp (mtime, size) only, so a kernel
-    that calls kernels of other files would keep running their old code after they change.
-    This hashes the dependencies (paths relative to the repository root) and, when the hash
-    differs from the one recorded beside the cache, touches ``kernel_file`` (content unchanged),
-    which makes numba recompile. Does nothing when JIT is off.
+    numba keys a cached kernel on its own source file only (its contents' hash since numba
+    0.57, its mtime and size before), so a kernel that calls kernels of other files would keep
+    running their old code after they change. This hashes the dependencies (paths relative to
+    the repository root) and, when the hash differs from the one recorded beside the cache,
+    deletes ``kernel_file``'s cache entries wherever numba may keep them and touches the file
+    (content unchanged, for the mtime-keyed versions): numba then recompiles. Does nothing when
+    JIT is off.
     """
     if not JIT_ENABLED:
         return
@@ -62,8 +64,38 @@ def refresh_cache_on_change(kernel_file: str, dependencies: tuple[str, ...]) -> 
     except OSError:
         pass
     try:
+        for folder in _numba_cache_dirs(src):
+            for entry in (*folder.glob(f"{src.stem}.*.nbi"), *folder.glob(f"{src.stem}.*.nbc")):
+                entry.unlink(missing_ok=True)
         os.utime(src)
         stamp.parent.mkdir(exist_ok=True)
         stamp.write_text(digest)
     except OSError:  # read-only install: the cache may be stale, as numba's own behaviour
         pass
+
+
+def _numba_cache_dirs(src: "Path") -> list["Path"]:
+    """Where numba may keep ``src``'s compiled kernels: the folder of each of its cache locators that
+    takes the file (NUMBA_CACHE_DIR, the in-tree ``__pycache__``, the user-wide cache), else the
+    ``__pycache__`` beside it."""
+    from pathlib import Path
+
+    dirs = [src.parent / "__pycache__"]
+    try:
+        from numba.core.caching import _CacheImpl
+
+        locators = list(_CacheImpl._locator_classes)
+    except (ImportError, AttributeError):  # another numba layout: the in-tree folder only
+        return dirs
+
+    def probe() -> None:  # a function "of" src for the locators (they read its first line number)
+        pass
+
+    for cls in locators:
+        try:
+            loc = cls.from_function(probe, str(src))
+        except Exception:  # noqa: BLE001 - a locator that does not take this file
+            continue
+        if loc is not None and Path(loc.get_cache_path()) not in dirs:
+            dirs.append(Path(loc.get_cache_path()))
+    return dirs

@@ -263,8 +263,8 @@ def test_stats_json_is_serialisable(tcp_server: Server, mavutil_v2: None) -> Non
 REPO = Path(__file__).resolve().parents[1]
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
@@ -362,6 +362,8 @@ def test_sigint_shuts_the_server_down_cleanly() -> None:
     try:
         assert proc.stderr is not None
         line = proc.stderr.readline()  # "listening on ..." once the socket is bound
+        if "Python physics" in line:  # (QUADLINK_NO_JIT=1: the notice that the Python plant flies comes first)
+            line = proc.stderr.readline()
         assert "listening on tcp://127.0.0.1:" in line, line
         with socket.create_connection(("127.0.0.1", port), timeout=TIMEOUT_S):
             pass  # a client came and went: the server keeps listening
@@ -435,14 +437,15 @@ class RawLockstepClient:
 
 
 def _compiled_server(speed: float) -> Server:
-    """serve_hil on paper_px4's plant on compiled physics (the lean HIL step), one boot step."""
+    """serve_hil on paper_px4's plant on compiled physics (the lean HIL step; the Python Simulator under
+    QUADLINK_NO_JIT=1, which the fast path serves the same way), one boot step."""
     from bridge.mavlink.plant import compiled_plant
     from bridge.mavlink.sim_server import _build_simulator
     from bridge.scenario import load_scenario
 
     s = Server.__new__(Server)
-    plant = compiled_plant(_build_simulator(load_scenario(str(REPO / "scenarios" / "paper_px4.yaml"))))
-    assert plant is not None
+    sim = _build_simulator(load_scenario(str(REPO / "scenarios" / "paper_px4.yaml")))
+    plant = compiled_plant(sim) or sim
     s.sim, s.u_h = plant, 0.5
     s.core = core = HilSimulatorCore(plant, HilConfig(boot_steps=1))
     s.fast_steps = 0  # steps the fast path took (HilSimulatorCore.step_on_answer granted a step)
@@ -477,7 +480,9 @@ def test_the_fast_path_sends_the_general_loops_bytes_on_the_lean_step() -> None:
         finally:
             c.close()
             s.shutdown()
-        assert s.core._lean is not None and s.result is not None
+        from sim.jit import JIT_ENABLED
+
+        assert (s.core._lean is not None) == JIT_ENABLED and s.result is not None  # the lean step with numba
     (fast, hil_f, link_f, t_f, n_fast), (slow, hil_s, link_s, t_s, n_slow) = runs
     assert n_fast > 350 and n_slow == 0  # the first run took the fast path, the paced one never did
     assert t_f == t_s == [4000 * (k + 1) for k in range(400)]
@@ -551,3 +556,79 @@ def test_a_second_client_is_refused_while_the_fast_path_serves_the_first() -> No
         s.shutdown()
     assert refused == 1 and s.transport.statistics.connections == 1
     assert c.times == [4000 * (k + 1) for k in range(steps)] and s.fast_steps > steps // 2
+
+
+def test_periodic_signals_do_not_hold_the_fast_path_past_its_stop_bound() -> None:
+    """The fast path waits for the answer at most 50 ms between stop checks, signals or not: with a 100 Hz
+    no-op SIGALRM handler (a profiler, a status timer) and a silent autopilot, stop is seen within 0.15 s.
+    (A blocking recv under SO_RCVTIMEO restarted its whole timeout at every signal and never returned.)"""
+    from bridge.mavlink.sim_server import _build_simulator
+    from bridge.mavlink.plant import compiled_plant
+    from bridge.scenario import load_scenario
+
+    sim = _build_simulator(load_scenario(str(REPO / "scenarios" / "paper_px4.yaml")))
+    core = HilSimulatorCore(compiled_plant(sim) or sim, HilConfig(boot_steps=1))
+    tr = TcpServer("127.0.0.1", 0)
+    stop = threading.Event()
+    stopped_at: list[float] = []
+
+    def autopilot() -> None:
+        c = RawLockstepClient(tr.port)
+        try:
+            c.run(50)
+            c.settle()
+            time.sleep(0.2)  # silent, connected
+            stopped_at.append(time.monotonic())
+            stop.set()
+            time.sleep(1.0)
+        finally:
+            c.close()
+
+    old = signal.signal(signal.SIGALRM, lambda *_: None)
+    signal.setitimer(signal.ITIMER_REAL, 0.01, 0.01)
+    th = threading.Thread(target=autopilot, daemon=True)
+    th.start()
+    try:
+        serve_hil(core, tr, speed=0.0, stop=stop.is_set)  # on the main thread, where the handler runs
+        returned = time.monotonic()
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+        th.join(TIMEOUT_S)
+        tr.close()
+    assert stopped_at and returned - stopped_at[0] < 0.15, returned - stopped_at[0]
+
+
+def _stamp(t_us: int) -> bytes:
+    return t_us.to_bytes(8, "little", signed=True)
+
+
+def test_the_companion_gate_holds_a_simulator_ahead_and_releases_a_silent_companion() -> None:
+    """CompanionGate: the simulator may not run more than lag_us ahead of the companion's last answered
+    ODOMETRY; once the companion has been silent for release_s of wall time nothing holds, even if its last
+    stamp arrived while the simulator was within the lag (and so was not read at once)."""
+    from bridge.mavlink.sim_server import CompanionGate
+
+    port = free_port(socket.SOCK_DGRAM)
+    gate = CompanionGate(port, lag_us=24_000, release_s=0.1)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        assert not gate.holding(10**9)  # before the first stamp it holds nothing
+        tx.sendto(_stamp(0), ("127.0.0.1", port))
+        time.sleep(0.005)
+        assert not gate.holding(4000) and gate.latest_us == 0
+        assert gate.holding(24_001)  # beyond the lag of a live companion: hold
+        tx.sendto(_stamp(4000), ("127.0.0.1", port))  # its last stamp
+        last = time.monotonic()
+        while time.monotonic() - last < 0.15:  # the simulator steps on within the lag
+            assert not gate.holding(8000)
+            time.sleep(0.01)
+        assert gate.latest_us == 4000
+        assert not gate.holding(28_001)  # silent for 150 ms > release_s: released
+        tx.sendto(b"short", ("127.0.0.1", port))
+        time.sleep(0.005)
+        gate.holding(10**9)
+        assert gate.statistics()["bad_datagrams"] == 1
+    finally:
+        tx.close()
+        gate.close()

@@ -282,3 +282,5 @@ def test_step_on_answer_is_receive_then_step_then_send():
     assert ca.statistics.stale_actuator_messages > 0 and ca.statistics.commands_received > 0
     assert ca.conn.statistics.as_dict() == cb.conn.statistics.as_dict() and ca.conn.statistics.garbage_bytes > 0
     assert np.array_equal(a[0].X, b[0].X) and np.array_equal(a[0].M, b[0].M)
+    with pytest.raises(ValueError):  # a length beyond the buffer: refused, never read past it
+        ca.step_on_answer(bytearray(64), 65)

@@ -367,6 +367,8 @@ class LeanHilStep:
 
     def actuators_in(self, buf: bytearray, n: int) -> tuple[int, int, int, list[float]] | None:
         """``actuators(bytes(buf[:n]))`` without the copy: ``buf`` is a receive buffer the caller reuses."""
+        if not 0 <= n <= len(buf):  # the kernel does not check its bounds
+            raise ValueError(f"{n} bytes of a {len(buf)}-byte buffer")
         if buf is not self._rx:
             self._rx, self._rx_u8 = buf, np.frombuffer(buf, dtype=np.uint8)
         if not self._decode_rx(self._rx_u8, n, self.f4, self.u4, self.controls, self.head):

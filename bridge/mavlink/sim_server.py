@@ -49,9 +49,9 @@ the run 2.9-3.3x -> 4.8-5.0x real time.
 
 The fast path. In the steady lockstep (unpaced, past the boot, one TCP peer,
 nothing held, pending or queued) the loop leaves the general turn for a tight
-one: one blocking receive of the autopilot's answer into a reused buffer
-(``TcpServer.recv_into``, at most 50 ms: ``stop`` is still checked at least
-that often), the step it grants (``HilSimulatorCore.step_on_answer``: the
+one: one wait on the autopilot's socket alone and one receive of its answer
+into a reused buffer (``TcpServer.recv_into``, at most 50 ms, signals or not:
+``stop`` is still checked at least that often), the step it grants (``HilSimulatorCore.step_on_answer``: the
 kernel's decode, the step, the frames), the send; only then the truth row and
 the checks the general turn makes before it waits (stop, duration, safing,
 the companion gate, the lockstep flag). Anything else (a timeout, a
@@ -102,6 +102,7 @@ _IDLE_POLL_S = 0.05
 _MAX_LAG_S = 0.1
 _FAST_SLICE_S = 0.02  # the fast path hands back to the general loop's poll (the listener) this often
 _RECV_SIZE = 65536
+_GATE_READ_S = 0.005  # the companion gate reads its stamps at least this often (its release is that exact)
 
 
 class Pacer:
@@ -198,7 +199,8 @@ class CompanionGate:
         self.sock.setblocking(False)
         self.lag_us, self.release_s = int(lag_us), float(release_s)
         self.latest_us: int | None = None
-        self._last_wall = 0.0
+        self._last_wall = 0.0  # when the latest stamp was read (at most _GATE_READ_S after it came)
+        self._drained_at = 0.0
         self.holds = 0
         self.hold_s = 0.0
         self.bad_datagrams = 0
@@ -220,9 +222,10 @@ class CompanionGate:
 
     def holding(self, t_us: int) -> bool:
         """True while the simulator at ``t_us`` must wait for the companion."""
-        latest = self.latest_us
-        if latest is not None and t_us - latest <= self.lag_us:
-            return False  # within the lag: a newer stamp cannot make it hold (read when one might)
+        latest, now = self.latest_us, time.monotonic()
+        if latest is not None and t_us - latest <= self.lag_us and now - self._drained_at < _GATE_READ_S:
+            return False  # within the lag a newer stamp cannot make it hold: read every _GATE_READ_S only
+        self._drained_at = now
         self._drain()
         return (self.latest_us is not None and t_us - self.latest_us > self.lag_us
                 and time.monotonic() - self._last_wall < self.release_s)
@@ -273,7 +276,7 @@ def serve_hil(
     step_us = core.config.step_us
     compute_s = answer_wait_s = overlapped_s = 0.0
     answered = 0
-    # the steady lockstep's fast path: unpaced, on a transport with a blocking receive
+    # the steady lockstep's fast path: unpaced, on a transport that has it (TcpServer.recv_into)
     fast = pacer.speed == 0 and core.config.lockstep and hasattr(transport, "recv_into")
     if fast:
         fast_ready, recv_into, send = transport.fast_ready, transport.recv_into, transport.send
@@ -352,7 +355,7 @@ def serve_hil(
             step_pacer.stepped(step_us)
             waiting_said = None
             if fast and core.actuator_seen:
-                # The steady lockstep (module docstring, "The fast path"): per step one blocking receive of
+                # The steady lockstep (module docstring, "The fast path"): per step one bounded receive of
                 # the answer, the step it grants, the send; then, off the critical path, the truth row and
                 # what the general loop checks before it waits. Back to the general loop for anything else.
                 slice_end = t_sent + _FAST_SLICE_S

@@ -52,12 +52,13 @@ request/response exchange, and Nagle's algorithm with delayed ACKs would add
 up to ~40 ms to each.
 
 The steady lockstep's fast path (``TcpServer.recv_into``, ``sim_server``):
-one blocking ``recv`` of the client into the caller's buffer, bounded by the
-socket's receive timeout (``SO_RCVTIMEO``, ``FAST_RECV_TIMEOUT_S``), instead of
-an epoll wait, an event list and a second syscall; ``fast_ready`` says when it
-may be used (a client, nothing held, pending or queued). The client socket is
-therefore blocking at the OS level, and every other read and write on it says
-``MSG_DONTWAIT``: nothing else ever blocks. The listener is not watched during
+a ``poll(2)`` on the client alone, bounded by ``FAST_RECV_TIMEOUT_S``, then one
+``recv`` into the caller's buffer, instead of an epoll wait over every socket
+and an event list; ``fast_ready`` says when it may be used (a client, nothing
+held, pending or queued). A signal does not extend the bound: CPython retries
+an interrupted poll with the time left (PEP 475), where a blocking ``recv``
+under ``SO_RCVTIMEO`` would start its whole timeout again at every signal
+(a 20 Hz timer kept it from ever returning). The listener is not watched during
 such a receive; the owner goes back to ``poll`` within tens of milliseconds
 (``sim_server``), well inside ``restart_grace_s``.
 """
@@ -66,9 +67,9 @@ from __future__ import annotations
 
 import errno
 import ipaddress
+import select
 import selectors
 import socket
-import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -81,9 +82,9 @@ __all__ = ["Endpoint", "parse_endpoint", "TcpServer", "UdpEndpoint", "open_serve
 Event = tuple[str, Any]
 _RECV_SIZE = 65536
 _DONTWAIT = socket.MSG_DONTWAIT
-# the fast path's blocking receive returns (nothing) after this long: the caller checks its stop flag
+# the fast path's wait returns (nothing) after this long: the caller checks its stop flag
 FAST_RECV_TIMEOUT_S = 0.05
-_RCVTIMEO = struct.pack("ll", 0, int(FAST_RECV_TIMEOUT_S * 1e6))  # struct timeval
+_FAST_WAIT_MS = int(FAST_RECV_TIMEOUT_S * 1000)
 
 
 @dataclass(frozen=True)
@@ -183,7 +184,7 @@ class TcpServer:
         self._pending: list[Event] = []  # events produced inside send() (a disconnect), reported by poll()
         self._closed = False
         self._accepting = True
-        self._blocking_ok = False  # the client socket blocks (bounded by SO_RCVTIMEO) in recv_into
+        self._client_poll: Any = None  # poll(2) on the client alone, for recv_into (None: no fast path)
 
     @property
     def port(self) -> int:
@@ -250,6 +251,7 @@ class TcpServer:
                 n = 0
             except OSError as e:
                 if e.errno not in (errno.EAGAIN, errno.EWOULDBLOCK):
+                    self.statistics.bytes_dropped += len(data)
                     self._drop_client(self._pending, f"send error: {e}")
                     return
                 n = 0
@@ -271,19 +273,21 @@ class TcpServer:
     def fast_ready(self) -> bool:
         """Whether ``recv_into`` may serve now: a client, no newcomer held, no event pending, nothing queued."""
         return (self._client is not None and self._held is None and not self._pending and not self._out
-                and self._blocking_ok)
+                and self._client_poll is not None)
 
     def recv_into(self, buf: bytearray) -> int:
-        """One blocking receive from the client into ``buf`` (the steady lockstep's fast path; ``fast_ready``
-        first): the number of bytes read, 0 when none came within ``FAST_RECV_TIMEOUT_S`` or the client left
-        (its ``disconnected`` event then comes from the next ``poll``)."""
-        sock = self._client
-        if sock is None:
+        """One receive from the client into ``buf``, waiting at most ``FAST_RECV_TIMEOUT_S`` for it (the steady
+        lockstep's fast path; ``fast_ready`` first): the number of bytes read, 0 when none came in time or the
+        client left (its ``disconnected`` event then comes from the next ``poll``)."""
+        sock, wait = self._client, self._client_poll
+        if sock is None or wait is None:
             return 0
         try:
+            if not wait.poll(_FAST_WAIT_MS):
+                return 0
             n = sock.recv_into(buf)
         except (BlockingIOError, InterruptedError):
-            return 0  # the receive timeout: nothing came
+            return 0
         except OSError as e:
             if e.errno in (errno.EAGAIN, errno.EWOULDBLOCK):
                 return 0
@@ -345,14 +349,12 @@ class TcpServer:
         events.append(("refused", addr))
 
     def _take(self, sock: socket.socket, addr: Any, events: list[Event]) -> None:
-        # blocking for recv_into (bounded by SO_RCVTIMEO); every other call says MSG_DONTWAIT
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, _RCVTIMEO)
-            sock.setblocking(True)
-            self._blocking_ok = True
-        except OSError:  # no receive timeout: no blocking receive either
-            sock.setblocking(False)
-            self._blocking_ok = False
+        sock.setblocking(False)
+        if hasattr(select, "poll"):  # recv_into's wait on this client alone
+            self._client_poll = select.poll()
+            self._client_poll.register(sock, select.POLLIN)
+        else:
+            self._client_poll = None
         try:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         except OSError:
@@ -453,7 +455,7 @@ class TcpServer:
         except (KeyError, ValueError):
             pass
         sock.close()
-        self._client, self._peer = None, None
+        self._client, self._peer, self._client_poll = None, None, None
         self._accepting = False  # the next client only after accept_peers() (the vehicle made safe)
         self._update_listener()
         events.append(("disconnected", reason))
