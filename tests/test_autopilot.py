@@ -352,9 +352,23 @@ def test_arming_is_refused_without_a_simulator_and_forced_arming_skips_the_check
 def test_arming_on_the_ground_with_a_valid_estimate_shows_in_the_heartbeat():
     b = ready_bench()
     assert b.ack(m.MAV_CMD_COMPONENT_ARM_DISARM, 1) == m.MAV_RESULT_ACCEPTED
-    b.advance_host(1_000_000)
+    b.step(250)  # 1 s of vehicle time: in lockstep the HEARTBEAT follows the vehicle clock, as PX4's
     hb = b.of_type("HEARTBEAT")[-1]
     assert hb.base_mode & m.MAV_MODE_FLAG_SAFETY_ARMED and hb.system_status == m.MAV_STATE_ACTIVE
+
+
+def test_in_lockstep_the_heartbeat_follows_the_vehicle_clock():
+    """PX4 in lockstep SITL runs every timer on the simulator's clock: 1 Hz of vehicle time however fast the
+    run goes, none while a running simulator pauses; host time again once it has stopped stepping."""
+    b = ready_bench()
+    n0 = len(b.of_type("HEARTBEAT"))
+    b.step(1250)  # 5 s of vehicle time, as fast as the bench goes
+    assert len(b.of_type("HEARTBEAT")) - n0 in (5, 6)
+    n1 = len(b.of_type("HEARTBEAT"))
+    b.advance_host(900_000)  # the simulator pauses (still running: within its idle bound)
+    assert len(b.of_type("HEARTBEAT")) == n1
+    b.advance_host(10_000_000)  # stopped: the autopilot is alive on the host clock
+    assert len(b.of_type("HEARTBEAT")) > n1
 
 
 def test_auto_disarm_after_com_disarm_prflt_without_takeoff():
@@ -385,8 +399,7 @@ def test_offboard_is_accepted_at_the_first_setpoint_as_px4_v1_13_does():
     b.step(1)
     assert b.ack(m.MAV_CMD_DO_SET_MODE, 1, 6, 0) == m.MAV_RESULT_ACCEPTED
     assert b.ap.mode == "OFFBOARD"
-    b.advance_host(1_000_000)
-    assert decode_px4_custom_mode(b.of_type("HEARTBEAT")[-1].custom_mode) == (6, 0)
+    assert decode_px4_custom_mode(b.ap._msg_heartbeat().custom_mode) == (6, 0)  # what its next HEARTBEAT says
 
 
 def test_offboard_is_refused_once_the_last_setpoint_is_older_than_com_of_loss_t():

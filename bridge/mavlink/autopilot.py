@@ -600,6 +600,9 @@ class MockAutopilot:
         self._boot_host_us = now_us
         self._host_us = now_us  # the newest host time passed in
         self._next_heartbeat_us = now_us
+        # In lockstep, while the simulator steps, the API links' HEARTBEAT follows the vehicle clock (as
+        # PX4's in lockstep SITL, whose every timer is the simulator's): _emit_streams. None: not yet.
+        self._next_vehicle_heartbeat_us: int | None = None
         self._next_idle_status_us = now_us + cfg.idle_status_interval_us
         self.statustexts: deque[tuple[int, str]] = deque(maxlen=64)  # (severity, text), newest last
         self.statustexts_total = 0
@@ -618,6 +621,7 @@ class MockAutopilot:
 
     # ------------------------------------------------------------------ state
     def _reset_vehicle(self) -> None:
+        self._next_vehicle_heartbeat_us = None  # a new vehicle clock
         self.armed = False
         self.mode: str = "HOLD"
         self.failsafe = False
@@ -742,7 +746,12 @@ class MockAutopilot:
             self._finish_step(now_us)
         silent = self._silent_before_simulator()
         if now_us >= self._next_heartbeat_us:
-            if not silent:
+            if silent:
+                pass
+            elif cfg.lockstep and self._sim_running(now_us):
+                if self._hil_connected:  # the API links' come on the vehicle clock (_emit_streams)
+                    self._hil_send(self._msg_heartbeat())
+            else:
                 self._send_heartbeats()
             self._next_heartbeat_us = max(self._next_heartbeat_us + cfg.heartbeat_interval_us, now_us + 1)
         if now_us >= self._next_idle_status_us:
@@ -1662,6 +1671,14 @@ class MockAutopilot:
 
     def _emit_streams(self, t: int) -> list[_ApiLink]:
         """Send every stream due at vehicle time t; the links that got ODOMETRY from a lockstep peer."""
+        if self.config.lockstep:  # the HEARTBEAT on the vehicle clock (see __init__)
+            nh = self._next_vehicle_heartbeat_us
+            if nh is None or t >= nh:
+                hb = self._msg_heartbeat()
+                for ln in self.links:
+                    ln.send(hb)
+                iv = self.config.heartbeat_interval_us
+                self._next_vehicle_heartbeat_us = nh + iv if nh is not None and nh + iv > t else t + iv
         waiting = []
         for ln in self.links:
             for s, mid, fast in ln.plan:  # ln.streams with an interval (or a one-off), in its order
