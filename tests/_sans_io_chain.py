@@ -39,3 +39,15 @@ def fire_due_timers(cores: Sequence[Any], now_us: int) -> None:
         t = core.get_timer()
         if t is not None and t <= now_us:
             core.handle_timer(now_us)
+
+
+def lockstep_turn(hil: HilSimulatorCore, ap: MockAutopilot, now_us: int) -> tuple[bytes, bytes]:
+    """One lockstep turn between the two cores at host time ``now_us``: the autopilot's HIL bytes to the
+    simulator, its step if granted, the step's messages to the autopilot. (those HIL bytes, what the
+    autopilot then has for its first API link)."""
+    to_sim = ap.data_to_send_hil()
+    hil.receive_data(to_sim)
+    if hil.ready_to_step():
+        hil.step()
+    ap.receive_hil(hil.data_to_send(), now_us)
+    return to_sim, ap.data_to_send(0)

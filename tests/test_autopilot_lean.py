@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import random
+from typing import Any
 
 import numpy as np
 import pytest
@@ -89,24 +90,31 @@ def _same(a: tuple, b: tuple) -> bool:
     return repr(a) == repr(b)  # NaN == NaN
 
 
+def _fed_in_chunks(data: bytes, rng: random.Random, max_chunk: int) -> tuple[Any, Any, list, list]:
+    """A full and a lean (the mock autopilot's HIL set) parser fed ``data`` in the same TCP-like chunks
+    (frames cut anywhere): (full, lean, full's events, lean's events)."""
+    full, lean = MavlinkConnection(1, 1), MavlinkConnection(1, 1)
+    lean.set_lean(decode=apm._HIL_LEAN, skip=apm._hil_skip_ids())
+    got_full: list = []
+    got_lean: list = []
+    pos = 0
+    while pos < len(data):
+        k = rng.randrange(1, max_chunk)
+        for c in (full, lean):
+            c.receive_data(data[pos:pos + k])
+        pos += k
+        got_full += list(full.events())
+        got_lean += list(lean.events())
+    return full, lean, got_full, got_lean
+
+
 @pytest.mark.parametrize("damage", [False, True], ids=["clean", "hostile"])
 def test_lean_decoding_hands_out_the_decoders_values_and_keeps_every_statistic(damage):
     rng = random.Random(11)
     data = _hil_stream(rng, 300)
     if damage:
         data = _damaged(data, rng)
-    full, lean = MavlinkConnection(1, 1), MavlinkConnection(1, 1)
-    lean.set_lean(decode=apm._HIL_LEAN, skip=apm._hil_skip_ids())
-    got_full, got_lean = [], []
-    pos = 0
-    while pos < len(data):  # TCP-like chunks: frames cut anywhere
-        k = rng.randrange(1, 700)
-        chunk = data[pos:pos + k]
-        pos += k
-        full.receive_data(chunk)
-        lean.receive_data(chunk)
-        got_full += list(full.events())
-        got_lean += list(lean.events())
+    full, lean, got_full, got_lean = _fed_in_chunks(data, rng, 700)
     assert full.statistics.as_dict() == lean.statistics.as_dict()
     skip = set(apm._hil_skip_ids())
     want = [x for x in got_full if x.get_msgId() not in skip]
@@ -454,17 +462,7 @@ def test_the_lean_run_tracks_each_senders_sequence_as_the_decoder_does(damage):
     data = _two_sender_stream(rng, 1500)
     if damage:
         data = _damaged(data, rng)
-    full, lean = MavlinkConnection(1, 1), MavlinkConnection(1, 1)
-    lean.set_lean(decode=apm._HIL_LEAN, skip=apm._hil_skip_ids())
-    got_full, got_lean = [], []
-    pos = 0
-    while pos < len(data):
-        k = rng.randrange(1, 900)
-        for c in (full, lean):
-            c.receive_data(data[pos:pos + k])
-        pos += k
-        got_full += list(full.events())
-        got_lean += list(lean.events())
+    full, lean, got_full, got_lean = _fed_in_chunks(data, rng, 900)
     st = lean.statistics
     assert full.statistics.as_dict() == st.as_dict()
     assert st.drops > 50 and st.frames_in > (0 if damage else 1400)  # gaps were counted, per sender

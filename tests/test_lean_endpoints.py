@@ -22,7 +22,7 @@ from bridge.mavlink import autopilot as apm
 from bridge.mavlink import offboard as ofb
 from bridge.mavlink.autopilot import _ApiLink
 from bridge.mavlink.core import MavlinkConnection, SigningConfig, SigningKey, mavlink2
-from _sans_io_chain import fire_due_timers, simulator_and_autopilot
+from _sans_io_chain import fire_due_timers, lockstep_turn, simulator_and_autopilot
 
 m = mavlink2
 SCENARIO = "scenarios/ci_smoke.yaml"
@@ -50,12 +50,7 @@ def _run(hil, ap, comp, steps: int, each=None):
     now = 0
     for k in range(steps):
         now += 1000
-        to_sim = ap.data_to_send_hil()
-        hil.receive_data(to_sim)
-        if hil.ready_to_step():
-            hil.step()
-        ap.receive_hil(hil.data_to_send(), now)
-        o = ap.data_to_send(0)
+        to_sim, o = lockstep_turn(hil, ap, now)
         for _ in range(3):
             if not o:
                 break

@@ -27,7 +27,7 @@ from bridge.mavlink import offboard as ofb
 from bridge.mavlink import units
 from bridge.mavlink.core import MAVLink_esc_status_message, MavlinkConnection, MavlinkLocalError, crc_x25, mavlink2
 from bridge.scenario import load_scenario
-from _sans_io_chain import fire_due_timers, simulator_and_autopilot
+from _sans_io_chain import fire_due_timers, lockstep_turn, simulator_and_autopilot
 from controllers.px4_mixer import Px4Mixer
 from controllers.types import ActuatorCommand
 from sim.frames import quat_to_euler, quat_to_rotation
@@ -62,11 +62,7 @@ def _fly(tmp_path, steps: int, on_datagram=None):
     now = 0
     for k in range(steps):
         now += step
-        hil.receive_data(ap.data_to_send_hil())
-        if hil.ready_to_step():
-            hil.step()
-        ap.receive_hil(hil.data_to_send(), now)
-        o = ap.data_to_send(0)
+        _, o = lockstep_turn(hil, ap, now)
         for _ in range(3):
             if not o:
                 break
