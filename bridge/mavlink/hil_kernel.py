@@ -342,7 +342,6 @@ class LeanHilStep:
         self.f4 = np.zeros(1, dtype=np.float32)
         self.u4 = self.f4.view(np.uint32)
         self.kinds = {m: k for m, k in KIND_OF_MSG.items() if k != KIND_ESC_STATUS or n_motors == 4}
-        self.plan = np.zeros(len(KIND_OF_MSG), dtype=np.int64)
         self._rpm_frames = n_motors
         self._plans: dict[tuple[int, ...], tuple[np.ndarray, int, list[tuple[str, int]]]] = {}  # encode_due
         self.controls = np.zeros(16)
@@ -382,8 +381,9 @@ class LeanHilStep:
         absorb(self.SST, self.P.sout, self.P.acc)
 
     def encode_due(self, t_us: int, due: list[int]) -> tuple[bytes, bool, int]:
-        """``encode`` of the step whose interval streams ``due`` (message ids, STREAM_IDS order) are due: the
-        longest prefix it packs; (bytes, gps sent, length of that prefix). The plan of each ``due`` seen
+        """This step's HIL_SENSOR, HIL_GPS (a new fix) and the interval streams ``due`` (message ids, STREAM_IDS
+        order) as wire bytes, as far as the longest prefix of ``due`` it packs goes; (bytes, gps sent, length
+        of that prefix). The plan of each ``due`` seen
         is kept (a run has a handful), so that a step fills nothing but the kernel's output."""
         key = tuple(due)
         plan = self._plans.get(key)
@@ -416,26 +416,3 @@ class LeanHilStep:
         for name, c in counts:
             out[name] = out.get(name, 0) + c
         return self.tx[:size].tobytes(), gps, k
-
-    def encode(self, t_us: int, kinds: list[int]) -> tuple[bytes, bool]:
-        """This step's HIL_SENSOR, HIL_GPS (a new fix) and ``kinds`` streams as wire bytes; (bytes, gps sent)."""
-        plan, n = self.plan, len(kinds)
-        for j in range(n):
-            plan[j] = kinds[j]
-        mav, P, SST = self.conn.mav, self.P, self.SST
-        size = encode_step(self.tx, t_us, self.epoch_us, mav.seq, plan, n, SST, P.sout, P.acc, P.X, P.M, self.H,
-                           self.pay, self.f4, self.u4)
-        frames = int(SST[S_FRAMES])
-        gps = SST[S_GPS_SENT] != 0.0
-        mav.seq = (mav.seq + frames) & 0xFF
-        st = self.conn.statistics
-        st.frames_out += frames
-        st.bytes_out += size
-        out = st.messages_out
-        out["HIL_SENSOR"] = out.get("HIL_SENSOR", 0) + 1
-        if gps:
-            out["HIL_GPS"] = out.get("HIL_GPS", 0) + 1
-        for k in kinds:
-            name = _NAMES[k]
-            out[name] = out.get(name, 0) + (self._rpm_frames if k == KIND_RAW_RPM else 1)
-        return self.tx[:size].tobytes(), gps
