@@ -612,15 +612,16 @@ def inprocess_runs(sc: Any, seconds: float, quick: bool) -> dict[str, Any]:
     return res
 
 
-def mock_run(scenario_path: str, seconds: float | None) -> dict[str, Any]:
-    """A short --mode mock run: chain and whole-run real-time factors, step costs, lockstep wait."""
+def mock_run(scenario_path: str, seconds: float | None, cpu: str = "auto") -> dict[str, Any]:
+    """A short --mode mock run: chain and whole-run real-time factors, step costs, lockstep wait.
+    ``cpu``: the chain's CPU policy (bridge.cpu_affinity; the bench compares auto with off)."""
     from .mock_run import run_mock
     from .scenario import load_scenario
 
     sc = load_scenario(scenario_path, [f"duration_s={seconds:g}"] if seconds else [])
     with tempfile.TemporaryDirectory() as d:
         wall0 = time.perf_counter()
-        r = run_mock(sc, d, progress=False, write_report=False)
+        r = run_mock(sc, d, progress=False, write_report=False, cpu=cpu)
         wall = time.perf_counter() - wall0
     s = r.summary
     mav = s.get("mavlink") or {}
@@ -642,6 +643,7 @@ def mock_run(scenario_path: str, seconds: float | None) -> dict[str, Any]:
         "hil_steps": steps, "hil_step_us": hil.get("step_us"),
         "step_wall_us": loop_wall / steps * 1e6 if steps else None,
         "messages_per_step": frames / steps if steps else None,
+        "cpu": s.get("cpu"),
     }
     lock = api.get("lockstep_round_trip_ms") or {}
     out["lockstep_wait_ms_mean"] = lock.get("mean")
@@ -649,7 +651,7 @@ def mock_run(scenario_path: str, seconds: float | None) -> dict[str, Any]:
     return out
 
 
-def px4_run(launcher: str, seconds: float, version: str = "v1.15") -> dict[str, Any]:
+def px4_run(launcher: str, seconds: float, version: str = "v1.15", cpu: str = "auto") -> dict[str, Any]:
     """A short lockstep flight through real PX4 SITL (paper_px4, rates interface, gated companion): the
     run's real-time factor and quadlink's share of a lockstep step.
 
@@ -663,7 +665,7 @@ def px4_run(launcher: str, seconds: float, version: str = "v1.15") -> dict[str, 
 
     sc = load_scenario("scenarios/paper_px4.yaml", [f"duration_s={seconds:g}"])
     with tempfile.TemporaryDirectory() as d:
-        r = run_px4(sc, d, progress=False, write_report=False, launcher=launcher, version=version)
+        r = run_px4(sc, d, progress=False, write_report=False, launcher=launcher, version=version, cpu=cpu)
     s = r.summary
     hil = (s.get("mavlink") or {}).get("hil") or {}
     sim = ((s.get("mavlink") or {}).get("programs") or {}).get("sim") or {}
@@ -676,7 +678,18 @@ def px4_run(launcher: str, seconds: float, version: str = "v1.15") -> dict[str, 
             "simulator_cpu_per_step_us": (1e3 * hil["simulator_cpu_per_step_ms"]
                                           if hil.get("simulator_cpu_per_step_ms") else None),
             "simulator_share": hil.get("simulator_share_of_wall"),
-            "simulator_cpu_share": hil.get("simulator_cpu_share_of_wall")}
+            "simulator_cpu_share": hil.get("simulator_cpu_share_of_wall"),
+            "cpu": s.get("cpu")}
+
+
+def _median_run(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Of several runs, the one with the median chain real-time factor (the others' factors beside it)."""
+    ok = sorted((r for r in runs if r.get("real_time_factor")), key=lambda r: r["real_time_factor"])
+    if not ok:
+        return dict(runs[0])
+    out = dict(ok[(len(ok) - 1) // 2])
+    out["real_time_factors"] = [r.get("real_time_factor") for r in runs]
+    return out
 
 
 def whole_run(scenario_path: str, rounds: int) -> dict[str, Any]:
@@ -790,8 +803,17 @@ def run_bench(*, quick: bool = False, scenario: str = "scenarios/paper_simulink.
                                "companion_processing_us_p99": _percentile(busy, 99) if busy else None,
                                "udp_round_trip_us": res["socket_limit"]["udp_round_trip_us"]}
 
-    log("mock run ...")
-    res["mock"] = mock = mock_run(mock_scenario, 1.0 if quick else None)
+    # The chain on one CPU (the default) and wherever the scheduler puts it, interleaved: the pinning's
+    # gain (bridge.cpu_affinity) is a ratio of this run, whatever the machine's load.
+    log("mock runs, the chain on one CPU and unpinned ...")
+    pinned, unpinned = [], []
+    for _ in range(1 if quick else 2):
+        pinned.append(mock_run(mock_scenario, 1.0 if quick else None, cpu="auto"))
+        unpinned.append(mock_run(mock_scenario, 1.0 if quick else None, cpu="off"))
+    res["mock"] = mock = _median_run(pinned)
+    res["mock_unpinned"] = _median_run(unpinned)
+    if mock.get("real_time_factor") and res["mock_unpinned"].get("real_time_factor"):
+        mock["pinning_speedup"] = mock["real_time_factor"] / res["mock_unpinned"]["real_time_factor"]
     res["offboard_latency"]["mock_lockstep_wait_ms_mean"] = mock.get("lockstep_wait_ms_mean")
     res["offboard_latency"]["mock_lockstep_wait_ms_max"] = mock.get("lockstep_wait_ms_max")
 
@@ -812,10 +834,13 @@ def run_bench(*, quick: bool = False, scenario: str = "scenarios/paper_simulink.
     launcher = default_launcher()
     if launcher is not None and not quick:
         log("PX4 SITL lockstep run ...")
-        try:
-            res["px4"] = px4_run(str(launcher), 10.0)
-        except Exception as exc:  # PX4 is a fixture outside quadlink: a failed start is reported, not fatal
-            res["px4"] = {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
+        for key, cpu in (("px4", "auto"), ("px4_unpinned", "off")):
+            try:
+                res[key] = px4_run(str(launcher), 10.0, cpu=cpu)
+            except Exception as exc:  # PX4 is a fixture outside quadlink: a failed start is reported, not fatal
+                res[key] = {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
+        if res["px4"].get("real_time_factor") and res["px4_unpinned"].get("real_time_factor"):
+            res["px4"]["pinning_speedup"] = res["px4"]["real_time_factor"] / res["px4_unpinned"]["real_time_factor"]
     log("whole in-process run, with and without figures ...")
     res["whole_run"] = whole_run(scenario, 1 if quick else 3)
     rss = peak_rss()
@@ -862,10 +887,16 @@ def table_rows(r: dict[str, Any]) -> list[tuple[str, str, str]]:
     rows.append(("in-process compiled, px4_pid", _fmt(ip["real_time_factor_px4_pid"], "x RT", 1),
                  f"{ip['real_time_factor_px4_pid'] / ip['real_time_factor']:.2f}x the robust run"))
     rows += [
-        ("--mode mock chain (ci_smoke)", _fmt(mk["real_time_factor"], "x RT", 2),
+        ("--mode mock chain (ci_smoke), on one CPU", _fmt(mk["real_time_factor"], "x RT", 2),
          f"whole run {_fmt(mk['run_real_time_factor'], 'x', 2)} (start-up included), "
          f"{_fmt(mk['step_wall_us'], ' us', 0)} a HIL step"),
     ]
+    mu = r.get("mock_unpinned")
+    if mu:
+        rows.append(("--mode mock chain, unpinned (--cpu off)", _fmt(mu["real_time_factor"], "x RT", 2),
+                     f"on one CPU the chain is {_fmt(mk.get('pinning_speedup'), 'x', 2)} as fast "
+                     f"(interleaved runs: {', '.join(_fmt(x, '', 2) for x in mk.get('real_time_factors', []))} "
+                     f"against {', '.join(_fmt(x, '', 2) for x in mu.get('real_time_factors', []))})"))
     if "floor" in r:
         fl = r["floor"]
         rows.append(("codec + socket floor of the chain", _fmt(fl["real_time_factor"], "x RT", 1),
@@ -877,10 +908,18 @@ def table_rows(r: dict[str, Any]) -> list[tuple[str, str, str]]:
     if px and px.get("status") != "failed":
         rows.append((f"PX4 {px['version']} lockstep chain (paper_px4)", _fmt(px["real_time_factor"], "x RT", 2),
                      f"{_fmt(px['step_wall_us'], ' us', 0)} a 4 ms step, PX4 answers in {_fmt(px['px4_answer_us'], ' us', 0)}"))
-        rows.append(("quadlink's share of a PX4 lockstep step", _fmt(100 * (px["simulator_share"] or math.nan), " %", 0),
-                     f"critical path {_fmt(px['simulator_step_us'], ' us', 0)}; simulator CPU "
-                     f"{_fmt(px['simulator_cpu_per_step_us'], ' us', 0)} a step = "
-                     f"{_fmt(100 * (px['simulator_cpu_share'] or math.nan), ' %', 0)} of the wall time"))
+        pu = r.get("px4_unpinned")
+        if pu and pu.get("status") != "failed":
+            rows.append(("PX4 lockstep chain, unpinned (--cpu off)", _fmt(pu["real_time_factor"], "x RT", 2),
+                         f"on one CPU {_fmt(px.get('pinning_speedup'), 'x', 2)} as fast; simulator CPU "
+                         f"{_fmt(pu['simulator_cpu_per_step_us'], ' us', 0)} a step unpinned"))
+        # the CPU share is the comparable figure: the span from PX4's answer to our send returned holds
+        # PX4's own work whenever PX4 runs inside that send (always, on one CPU: docs/px4.md)
+        rows.append(("quadlink's share of a PX4 lockstep step (simulator CPU)",
+                     _fmt(100 * (px["simulator_cpu_share"] or math.nan), " %", 0),
+                     f"{_fmt(px['simulator_cpu_per_step_us'], ' us', 0)} of simulator CPU a step; answer recv to "
+                     f"send returned {_fmt(px['simulator_step_us'], ' us', 0)} = "
+                     f"{_fmt(100 * (px['simulator_share'] or math.nan), ' %', 0)} (PX4 runs inside that send)"))
     rows += [
         ("physics step, compiled ESC", _fmt(st["physics_step"], " us"),
          f"{st['physics_step_python_esc'] / st['physics_step']:.1f}x faster than Python ESC ({st['physics_step_python_esc']:.0f} us), "

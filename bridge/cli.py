@@ -64,6 +64,10 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--mixer", choices=("quad_x", "quad_w"), default="quad_x",
                      help="px4 mode, actuators interface: the mixer of the attached PX4's airframe "
                           "(quad_x: quadlink's airframe; quad_w: PX4's iris)")
+    run.add_argument("--cpu", default="auto", metavar="auto|off|N",
+                     help="mock/px4 mode: the CPU the lockstep chain runs on (default auto: a free CPU, claimed "
+                          "for the run, when the chain is lockstep and unpaced; off: wherever the scheduler "
+                          "puts it; N: that CPU)")
     run.add_argument("--no-progress", action="store_true", help="no progress bar even on a terminal")
     run.add_argument("--no-figures", action="store_true",
                      help="write the report without its PNG figures (the log keeps every series)")
@@ -170,14 +174,20 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"{scenario.duration_s:g} s, wind {scenario.wind.model})")
         return 0
     if args.command == "run":
+        from .cpu_affinity import parse_cpu_policy
         from .runner import run_inprocess
 
+        try:
+            cpu = parse_cpu_policy(args.cpu)
+        except ValueError as e:
+            print(f"quadlink: --cpu: {e}", file=sys.stderr)
+            return EXIT_BAD_INPUT
         prog = False if args.no_progress else None
         if args.mode == "mock":
             from .mock_run import run_mock
 
             res = run_mock(scenario, args.out, progress=prog, interface=args.interface or "actuators",
-                           figures=not args.no_figures)
+                           figures=not args.no_figures, cpu=cpu)
         elif args.mode == "px4":
             from .mock_run import run_px4
             from .px4_sitl import default_launcher
@@ -191,7 +201,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             res = run_px4(scenario, args.out, progress=prog, interface=interface, free_run=args.free_run,
                           launcher=launcher, version="v1.15" if args.px4_v115 else "v1.13",
                           instance=args.px4_instance, mixer=args.mixer, speed=args.sim_speed,
-                          figures=not args.no_figures)
+                          figures=not args.no_figures, cpu=cpu)
         else:
             res = run_inprocess(scenario, args.out, progress=prog, figures=not args.no_figures)
         _print_result(res.summary, res.out_dir)

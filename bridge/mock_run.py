@@ -65,6 +65,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from .cpu_affinity import CpuClaim, CpuPolicy, claim_cpu
 from .faults import LinkFaultConfig
 from .logging import (LOG_FILE, OFFBOARD_FILE, TRUTH_FILE, LogWriter, log_row_count, read_last_row, read_log,
                       standard_columns)
@@ -82,12 +83,13 @@ def _free_port(kind: int) -> int:
 _ROOT = Path(__file__).resolve().parents[1]  # the repository: where ``python -m bridge.cli`` is found
 
 
-def _start(name: str, args: list[str], out: Path) -> subprocess.Popen:
+def _start(name: str, args: list[str], out: Path, cpu: CpuClaim | None = None) -> subprocess.Popen:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(_ROOT)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
     with open(out / f"{name}.stderr.txt", "w", encoding="utf-8") as err:  # the child keeps its own copy
         return subprocess.Popen([sys.executable, "-m", "bridge.cli", *args], stdout=err, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, cwd=os.getcwd(), env=env, preexec_fn=die_with_parent)
+                                stdin=subprocess.DEVNULL, cwd=os.getcwd(), env=env,
+                                preexec_fn=cpu.preexec(die_with_parent) if cpu is not None else die_with_parent)
 
 
 def _stop(p: subprocess.Popen, wait_s: float = 5.0, grace_s: float = 0.0) -> int | None:
@@ -114,12 +116,13 @@ LANDING_WAIT_S = 60.0  # wall-clock bound on the autopilot's failsafe landing af
 def run_mock(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, *,
              progress: bool | None = None, write_report: bool = True, wall_timeout_s: float | None = None,
              control_rate_hz: float | None = None, interface: str = "actuators",
-             wait_companion_s: float = 10.0, figures: bool = True) -> RunResult:
+             wait_companion_s: float = 10.0, figures: bool = True, cpu: CpuPolicy = "auto") -> RunResult:
     """Simulator + mock autopilot + companion, lockstep through the whole chain, as fast as possible.
 
     The HIL step is the controller period (``control_rate_hz``, default the
     scenario's ``rates.controller_hz``); it must be a whole number of physics
     periods. ``wait_companion_s`` bounds the autopilot's startup gate.
+    ``cpu``: where the unpaced lockstep chain runs (``bridge.cpu_affinity``).
     """
     rate = float(control_rate_hz if control_rate_hz is not None else scenario.rates.controller_hz)
     step_us = int(round(1e6 / rate))
@@ -140,13 +143,15 @@ def run_mock(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, 
         # are (seeded, on the vehicle clock: bridge.faults).
         speed = "1"
         autopilot_args.append("--no-companion-lockstep")
+    not_pinned = "" if speed == "0" else "the chain is paced at real time (a lossy or slow offboard link): not pinned"
     return _run_chain(scenario, out_dir, "mock", f"tcp://127.0.0.1:{hil_port}", f"udp://127.0.0.1:{mav_port}",
                       with_autopilot=True,
                       sim_args=["--speed", speed, "--exit-on-disconnect", "--step-us", str(step_us),
                                 "--wind-clock", "takeoff"],
                       autopilot_args=autopilot_args,
                       airframe="quad_x", interface=interface, progress=progress, write_report=write_report,
-                      wall_timeout_s=wall_timeout_s, control_rate_hz=rate, step_us=step_us, figures=figures)
+                      wall_timeout_s=wall_timeout_s, control_rate_hz=rate, step_us=step_us, figures=figures,
+                      cpu=cpu, not_pinned=not_pinned)
 
 
 def lockstep_survives(faults: LinkFaultConfig | None) -> bool:
@@ -166,7 +171,7 @@ def run_px4(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, *
             progress: bool | None = None, write_report: bool = True, wall_timeout_s: float | None = None,
             control_rate_hz: float = 1e6 / PX4_STEP_US, interface: str = "rates", free_run: bool = False,
             launcher: str | os.PathLike[str] | None = None, version: str = "v1.13", instance: int | None = None,
-            mixer: str = "quad_x", speed: float = 0.0, figures: bool = True) -> RunResult:
+            mixer: str = "quad_x", speed: float = 0.0, figures: bool = True, cpu: CpuPolicy = "auto") -> RunResult:
     """Simulator + companion against PX4 SITL: started here from ``launcher``, or already running.
 
     With a ``launcher`` (``bridge.px4_sitl``) PX4 runs in ``out/px4`` on
@@ -187,6 +192,9 @@ def run_px4(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, *
     of tilt). So the simulator also waits for the companion's answers (its
     companion gate, ``sim --companion-gate``), which bounds the companion's
     lag to 24 ms of vehicle time whatever the speed (docs/px4.md).
+
+    ``cpu``: where the chain runs, PX4 included (``bridge.cpu_affinity``): only a lockstep PX4 that
+    quadlink starts is pinned (a running PX4's CPUs are its own; a free-running one keeps wall time).
     """
     from .px4_sitl import Px4Process
 
@@ -214,7 +222,10 @@ def run_px4(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, *
                       with_autopilot=False, sim_args=sim_args, autopilot_args=[], airframe=mixer,
                       interface=interface, progress=progress, write_report=write_report,
                       wall_timeout_s=wall_timeout_s, control_rate_hz=control_rate_hz, step_us=PX4_STEP_US,
-                      px4=px4, offboard_args=offboard_args, figures=figures, extra={"px4": {"version": version, "lockstep": not free_run,
+                      px4=px4, offboard_args=offboard_args, figures=figures, cpu=cpu,
+                      not_pinned=("PX4 runs on the wall clock (--free-run): not pinned" if free_run else
+                                  "" if px4 is not None else "PX4 was started outside quadlink: not pinned"),
+                      extra={"px4": {"version": version, "lockstep": not free_run,
                                               "instance": ports.instance, "started_by_quadlink": px4 is not None,
                                               "sim_speed": 1.0 if free_run else speed,
                                               "state_source": scenario.controller.state_source}})
@@ -225,7 +236,7 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
                progress: bool | None, write_report: bool, wall_timeout_s: float | None, control_rate_hz: float,
                step_us: int, px4: Any = None, extra: dict[str, Any] | None = None,
                landing_wait_s: float = LANDING_WAIT_S, offboard_args: list[str] | None = None,
-               figures: bool = True) -> RunResult:
+               figures: bool = True, cpu: CpuPolicy = "off", not_pinned: str = "") -> RunResult:
     out = Path(out_dir) if out_dir is not None else default_out_dir(scenario, f"{scenario.controller.name}-{mode}")
     out.mkdir(parents=True, exist_ok=True)
     resolved = out / "scenario.yaml"
@@ -250,6 +261,10 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
     bar = Progress(scenario.duration_s, f"{scenario.name}/{scenario.controller.name} ({mode})", progress)
     wall0 = time.perf_counter()
     codes: dict[str, int | None] = {}
+    # one CPU for the whole chain while it runs (bridge.cpu_affinity); claimed here, released at the end.
+    # ``auto`` pins only a chain that gains from it; a CPU number is the user's choice, always applied.
+    chain_cpu = CpuClaim(cpu, None, not_pinned) if not_pinned and not isinstance(cpu, int) else claim_cpu(cpu)
+
     class _Stopped(Exception):
         pass
 
@@ -289,21 +304,26 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
         for link, (listen, forward) in proxies.items():
             procs[f"proxy_{link}"] = _start(f"proxy_{link}", [
                 "proxy", str(resolved), "--link", link, "--listen", listen, "--forward", forward,
-                "--stats", str(out / f"proxy_{link}_stats.json")], out)
+                "--stats", str(out / f"proxy_{link}_stats.json")], out, chain_cpu)
         procs["sim"] = _start("sim", ["sim", str(resolved), "--hil", sim_hil, *sim_args,
-                                      "--log", str(out / TRUTH_FILE), "--stats", str(out / "sim_stats.json")], out)
+                                      "--log", str(out / TRUTH_FILE), "--stats", str(out / "sim_stats.json")], out,
+                              chain_cpu)
         if with_autopilot:
             procs["autopilot"] = _start("autopilot", ["autopilot", "--hil", hil, "--mavlink", mav, "--scenario",
                                                       str(resolved), "--airframe", airframe,
                                                       "--seed", str(scenario.seed), "--quiet",
                                                       "--stats", str(out / "autopilot_stats.json"),
-                                                      *autopilot_args], out)
+                                                      *autopilot_args], out, chain_cpu)
         procs["offboard"] = _start("offboard", ["offboard", str(resolved), "--connect", comp_mav, "--airframe",
                                                 airframe, "--interface", interface, "--rate", f"{control_rate_hz:g}",
                                                 "--log", str(out / OFFBOARD_FILE), "--stats",
-                                                str(out / "offboard_stats.json"), "--timeout", f"{bound:g}", *(offboard_args or [])], out)
+                                                str(out / "offboard_stats.json"), "--timeout", f"{bound:g}", *(offboard_args or [])],
+                                  out, chain_cpu)
         if px4 is not None:
-            px4.start()
+            px4.start(chain_cpu.preexec(die_with_parent))
+            chain_cpu.observe("px4", px4.proc.pid)
+        for name, p in procs.items():
+            chain_cpu.observe(name, p.pid)
         off = procs["offboard"]
         while off.poll() is None:
             if time.perf_counter() - wall0 > bound + 10:
@@ -351,6 +371,7 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
             codes["sim"] = _stop(procs["sim"], grace_s=5.0 if with_autopilot else 0.0)
         for name in [k for k in procs if k.startswith("proxy_")]:
             codes[name] = _stop(procs[name])
+        chain_cpu.release()
         bar.close()
     wall_s = time.perf_counter() - wall0
     # Each log is read once: the join, the summary and the report share these.
@@ -366,7 +387,7 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
         more["faults"] = faults
     summary = summarize(scenario, out, status, error, wall_s, _flight_s(log), "" if not crashed else "see sim_truth.f64",
                         extra={"mode": mode, "interface": interface, "control_rate_hz": control_rate_hz,
-                               "step_us": step_us, "process_exit_codes": codes,
+                               "step_us": step_us, "process_exit_codes": codes, "cpu": chain_cpu.as_dict(),
                                "mavlink": _link_stats(out, step_us), **more, **(extra or {})}, log=log)
     if write_report:
         given = {k: v for k, v in (("offboard", comp), ("sim_truth", truth)) if v}

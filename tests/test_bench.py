@@ -80,11 +80,29 @@ def test_the_table_reports_a_px4_run_and_a_failed_one(bench: dict) -> None:
            "step_wall_us": 800.0, "px4_answer_us": 600.0, "simulator_step_us": 150.0,
            "simulator_cpu_per_step_us": 120.0, "simulator_share": 0.19, "simulator_cpu_share": 0.15}
     rows = {a: (b, c) for a, b, c in table_rows({**bench, "px4": px4})}
-    assert rows["quadlink's share of a PX4 lockstep step"][0] == "19 %"
-    assert "120 us a step = 15 %" in rows["quadlink's share of a PX4 lockstep step"][1]
+    share = rows["quadlink's share of a PX4 lockstep step (simulator CPU)"]
+    assert share[0] == "15 %"
+    assert share[1].startswith("120 us of simulator CPU a step; answer recv to send returned 150 us = 19 %")
     assert rows["PX4 v1.15 lockstep chain (paper_px4)"][0] == "5.00x RT"
     failed = {a for a, _, _ in table_rows({**bench, "px4": {"status": "failed", "error": "no PX4"}})}
     assert not any("PX4" in a for a in failed)
+    unpinned = {**px4, "real_time_factor": 4.0, "simulator_cpu_per_step_us": 140.0}
+    rows = {a: (b, c) for a, b, c in table_rows({**bench, "px4": {**px4, "pinning_speedup": 1.25},
+                                                 "px4_unpinned": unpinned})}
+    assert rows["PX4 lockstep chain, unpinned (--cpu off)"] == ("4.00x RT", "on one CPU 1.25x as fast; simulator "
+                                                                "CPU 140 us a step unpinned")
+
+
+def test_the_mock_chain_is_measured_on_one_cpu_and_unpinned_side_by_side(bench: dict) -> None:
+    """bridge.cpu_affinity's gain is a ratio of one bench run: the chain pinned (the default) and not."""
+    from bridge.bench import table_rows
+
+    mk, mu = bench["mock"], bench["mock_unpinned"]
+    assert mu["status"] == "completed" and mu["cpu"]["policy"] == "off" and mu["cpu"]["pinned_to"] is None
+    assert mk["cpu"]["policy"] == "auto" and set(mk["cpu"]["programs"]) == {"sim", "autopilot", "offboard"}
+    assert mk["pinning_speedup"] == pytest.approx(mk["real_time_factor"] / mu["real_time_factor"])
+    rows = {a: (b, c) for a, b, c in table_rows(bench)}
+    assert rows["--mode mock chain, unpinned (--cpu off)"][0] == f"{mu['real_time_factor']:.2f}x RT"
 
 
 def test_a_json_path_that_cannot_be_written_is_refused_before_measuring(tmp_path) -> None:

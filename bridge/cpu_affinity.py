@@ -1,0 +1,159 @@
+"""One CPU for one lockstep chain: where a MAVLink run's programs may run.
+
+A lockstep chain (simulator, autopilot or PX4, companion, proxies) runs
+strictly in turn: each program waits in the kernel for the previous one's
+datagram or segment. Spread over the cores by the scheduler, every hand-over
+wakes an idle core; on a virtual machine that wake-up goes through the
+hypervisor and costs more than the work it hands over. On one core the woken
+program runs as soon as the waker blocks, and the caches hold only the chain.
+So a lockstep, unpaced run pins its programs to one CPU (``--cpu auto``, the
+default), measured in docs/architecture.md ("One core for the chain").
+
+Concurrent runs (a campaign, a test session) must not pile onto one core:
+``auto`` claims a CPU with a lock file (``flock``, released when the run's
+parent process exits, however it exits), the first free one among the CPUs
+this process may use; when every CPU is claimed the run is not pinned and the
+scheduler places it. ``off`` never pins; a number pins to that CPU without a
+claim (the user's choice, e.g. a core kept free with ``isolcpus``).
+
+Only the OS facts live here; which runs pin is ``bridge.mock_run``'s call.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+__all__ = ["CpuPolicy", "CpuClaim", "parse_cpu_policy", "claim_cpu", "pin_current_process"]
+
+CpuPolicy = str | int  # "auto", "off" or a CPU number
+
+
+def parse_cpu_policy(text: str | int) -> CpuPolicy:
+    """``auto``, ``off`` or a CPU number this process may run on; ValueError naming what was expected."""
+    if isinstance(text, int) and not isinstance(text, bool):
+        value: CpuPolicy = text
+    else:
+        word = str(text).strip().lower()
+        if word in ("auto", "off"):
+            return word
+        try:
+            value = int(word)
+        except ValueError:
+            raise ValueError(f"expected auto, off or a CPU number, found {text!r}") from None
+    allowed = _allowed_cpus()
+    if allowed is not None and value not in allowed:
+        raise ValueError(f"CPU {value} is not one this process may use ({_ranges(allowed)})")
+    return value
+
+
+@dataclass
+class CpuClaim:
+    """The CPU a run's programs are pinned to (None: not pinned) and why; ``release()`` frees the claim."""
+
+    policy: CpuPolicy
+    cpu: int | None
+    reason: str
+    _fd: int | None = None
+    programs: dict[str, list[int]] = field(default_factory=dict)  # what each started program may run on
+
+    def observe(self, name: str, pid: int) -> None:
+        """Record the CPUs the OS lets program ``pid`` run on (read back, not assumed)."""
+        try:
+            self.programs[name] = sorted(os.sched_getaffinity(pid))
+        except (OSError, AttributeError):
+            pass
+
+    def preexec(self, then: Callable[[], None] | None = None) -> Callable[[], None]:
+        """A ``preexec_fn`` that pins the child (and everything it starts) to the claimed CPU, after
+        ``then`` (e.g. ``die_with_parent``)."""
+        cpu = self.cpu
+
+        def run() -> None:
+            if then is not None:
+                then()
+            if cpu is not None:
+                pin_current_process(cpu)
+
+        return run
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing drops the flock
+            self._fd = None
+
+    def as_dict(self) -> dict[str, object]:
+        return {"policy": self.policy, "pinned_to": self.cpu, "reason": self.reason,
+                "programs": dict(self.programs)}
+
+    def __enter__(self) -> "CpuClaim":
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.release()
+
+
+def claim_cpu(policy: CpuPolicy, lock_dir: Path | None = None) -> CpuClaim:
+    """The CPU for one lockstep chain under ``policy`` (module docstring). Never raises for a host
+    that cannot pin (no ``sched_setaffinity``, one CPU, no lock directory): the claim says why not."""
+    if policy == "off":
+        return CpuClaim(policy, None, "off (--cpu off)")
+    allowed = _allowed_cpus()
+    if allowed is None:
+        return CpuClaim(policy, None, "this platform cannot set CPU affinity")
+    if isinstance(policy, int):
+        return CpuClaim(policy, policy, f"CPU {policy} (--cpu {policy})")
+    if len(allowed) < 2:
+        return CpuClaim(policy, None, "one CPU only: nothing to choose")
+    d = lock_dir if lock_dir is not None else Path(tempfile.gettempdir()) / f"quadlink-cpu-{os.getuid()}"
+    try:
+        d.mkdir(mode=0o700, exist_ok=True)
+    except OSError as e:
+        return CpuClaim(policy, None, f"no lock directory {d}: {e.strerror or e}")
+    for cpu in sorted(allowed):
+        try:
+            fd = os.open(d / f"cpu{cpu}.lock", os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
+        except OSError as e:
+            return CpuClaim(policy, None, f"cannot open a lock in {d}: {e.strerror or e}")
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)  # another run has this CPU
+            continue
+        return CpuClaim(policy, cpu, f"CPU {cpu}, the first free one of {_ranges(allowed)}", fd)
+    return CpuClaim(policy, None, f"every CPU ({_ranges(allowed)}) is claimed by another run: not pinned")
+
+
+def pin_current_process(cpu: int) -> None:
+    """This process (and the threads and children it starts afterwards) runs on ``cpu`` only."""
+    os.sched_setaffinity(0, {cpu})
+
+
+def _allowed_cpus() -> set[int] | None:
+    """The CPUs this process may run on, or None where affinity cannot be read or set."""
+    if not hasattr(os, "sched_getaffinity") or not hasattr(os, "sched_setaffinity"):
+        return None
+    try:
+        return set(os.sched_getaffinity(0))
+    except OSError:
+        return None
+
+
+def _ranges(cpus: set[int]) -> str:
+    """{0, 1, 2, 5} -> 'CPUs 0-2,5'."""
+    parts: list[str] = []
+    run: list[int] = []
+    for c in sorted(cpus):
+        if run and c == run[-1] + 1:
+            run.append(c)
+            continue
+        if run:
+            parts.append(f"{run[0]}-{run[-1]}" if len(run) > 1 else str(run[0]))
+        run = [c]
+    if run:
+        parts.append(f"{run[0]}-{run[-1]}" if len(run) > 1 else str(run[0]))
+    return "CPUs " + ",".join(parts)

@@ -1,0 +1,112 @@
+"""One CPU for one lockstep chain (bridge.cpu_affinity): the policy's words, the claims that keep
+concurrent runs on different CPUs, and the pin a started program gets."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import pytest
+
+from bridge.cpu_affinity import claim_cpu, parse_cpu_policy
+
+ALLOWED = sorted(os.sched_getaffinity(0))
+
+
+def test_the_policy_is_auto_off_or_a_cpu_this_process_may_use():
+    assert parse_cpu_policy("auto") == "auto"
+    assert parse_cpu_policy(" OFF ") == "off"
+    assert parse_cpu_policy(str(ALLOWED[-1])) == ALLOWED[-1]
+    with pytest.raises(ValueError, match="expected auto, off or a CPU number, found 'fast'"):
+        parse_cpu_policy("fast")
+    with pytest.raises(ValueError, match=r"CPU 4096 is not one this process may use \(CPUs "):
+        parse_cpu_policy("4096")
+    with pytest.raises(ValueError, match="CPU -1 is not one"):
+        parse_cpu_policy("-1")
+
+
+def test_off_never_pins_and_a_number_always_does(tmp_path):
+    assert claim_cpu("off", tmp_path).cpu is None
+    claim = claim_cpu(ALLOWED[0], tmp_path)
+    assert claim.cpu == ALLOWED[0] and not list(tmp_path.iterdir())  # the user's choice: no claim taken
+
+
+def test_concurrent_claims_get_different_cpus_until_none_is_left_then_a_released_one_is_free(tmp_path):
+    claims = [claim_cpu("auto", tmp_path) for _ in range(len(ALLOWED) + 1)]
+    try:
+        if len(ALLOWED) < 2:
+            assert all(c.cpu is None and "one CPU only" in c.reason for c in claims)
+            return
+        got = [c.cpu for c in claims[:-1]]
+        assert sorted(got) == ALLOWED  # each CPU once
+        assert claims[-1].cpu is None and "claimed by another run: not pinned" in claims[-1].reason
+        freed = claims[0].cpu
+        claims[0].release()
+        again = claim_cpu("auto", tmp_path)
+        assert again.cpu == freed
+        again.release()
+    finally:
+        for c in claims:
+            c.release()
+
+
+def test_a_claim_held_by_another_process_is_respected_and_freed_when_that_process_is_killed(tmp_path):
+    if len(ALLOWED) < 2:
+        assert claim_cpu("auto", tmp_path).cpu is None
+        return
+    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+        import sys, time
+        from pathlib import Path
+        from bridge.cpu_affinity import claim_cpu
+        c = claim_cpu("auto", Path({str(tmp_path)!r}))
+        print(c.cpu, flush=True)
+        time.sleep(30)
+    """)], stdout=subprocess.PIPE, text=True, cwd=os.path.dirname(os.path.dirname(__file__)))
+    try:
+        held = int(holder.stdout.readline())
+        mine = claim_cpu("auto", tmp_path)
+        assert mine.cpu is not None and mine.cpu != held
+        mine.release()
+        holder.send_signal(signal.SIGKILL)  # no clean-up in the holder: the kernel drops its flock
+        holder.wait(10)
+        claims = [claim_cpu("auto", tmp_path) for _ in ALLOWED]
+        assert held in [c.cpu for c in claims]
+        for c in claims:
+            c.release()
+    finally:
+        if holder.poll() is None:
+            holder.kill()
+            holder.wait(10)
+        holder.stdout.close()
+
+
+def test_a_program_started_with_the_claim_runs_on_that_cpu_only(tmp_path):
+    claim = claim_cpu(ALLOWED[-1], tmp_path)
+    # ``then`` (here: a process group of its own) runs too, before the pin
+    out = subprocess.run([sys.executable, "-c",
+                          "import os; print(sorted(os.sched_getaffinity(0)), os.getpgrp() == os.getpid())"],
+                         capture_output=True, text=True, timeout=30,
+                         preexec_fn=claim.preexec(lambda: os.setpgid(0, 0)))
+    assert out.stdout.strip() == f"[{ALLOWED[-1]}] True"
+    unpinned = subprocess.run([sys.executable, "-c", "import os; print(sorted(os.sched_getaffinity(0)))"],
+                              capture_output=True, text=True, timeout=30,
+                              preexec_fn=claim_cpu("off", tmp_path).preexec())
+    assert unpinned.stdout.strip() == str(ALLOWED)
+
+
+def test_observe_reads_back_what_the_os_lets_a_program_run_on(tmp_path):
+    claim = claim_cpu(ALLOWED[0], tmp_path)
+    p = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(5)"], preexec_fn=claim.preexec())
+    try:
+        time.sleep(0.05)
+        claim.observe("sleeper", p.pid)
+        assert claim.as_dict()["programs"] == {"sleeper": [ALLOWED[0]]}
+    finally:
+        p.kill()
+        p.wait(10)
+    claim.observe("gone", p.pid)  # a program that has exited is left out, not an error
+    assert "gone" not in claim.programs
