@@ -6,8 +6,9 @@ datagram or segment. Spread over the cores by the scheduler, every hand-over
 wakes an idle core; on a virtual machine that wake-up goes through the
 hypervisor and costs more than the work it hands over. On one core the woken
 program runs as soon as the waker blocks, and the caches hold only the chain.
-So a lockstep, unpaced run pins its programs to one CPU (``--cpu auto``, the
-default), measured in docs/architecture.md ("One core for the chain").
+So a lockstep, unpaced run moves its programs to one CPU once they run
+(``--cpu auto``, the default), measured in docs/architecture.md ("One CPU
+for the chain").
 
 Concurrent runs (a campaign, a test session) must not pile onto one core:
 ``auto`` claims a CPU with a lock file (``flock``, released when the run's
@@ -26,9 +27,8 @@ import os
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
-__all__ = ["CpuPolicy", "CpuClaim", "parse_cpu_policy", "claim_cpu", "pin_current_process"]
+__all__ = ["CpuPolicy", "CpuClaim", "parse_cpu_policy", "claim_cpu"]
 
 CpuPolicy = str | int  # "auto", "off" or a CPU number
 
@@ -61,25 +61,39 @@ class CpuClaim:
     _fd: int | None = None
     programs: dict[str, list[int]] = field(default_factory=dict)  # what each started program may run on
 
+    pinned_after_s: float | None = None  # wall time from the chain's start to its pin (None: not pinned)
+
     def observe(self, name: str, pid: int) -> None:
-        """Record the CPUs the OS lets program ``pid`` run on (read back, not assumed)."""
-        try:
-            self.programs[name] = sorted(os.sched_getaffinity(pid))
-        except (OSError, AttributeError):
-            pass
+        """Record the CPUs the OS lets program ``pid`` run on: the union over its threads and its child
+        processes' threads (read back, not assumed). A program that has exited is left out."""
+        cpus: set[int] = set()
+        for tid in _tasks(pid):
+            try:
+                cpus |= os.sched_getaffinity(tid)
+            except OSError:
+                pass
+        if cpus:
+            self.programs[name] = sorted(cpus)
 
-    def preexec(self, then: Callable[[], None] | None = None) -> Callable[[], None]:
-        """A ``preexec_fn`` that pins the child (and everything it starts) to the claimed CPU, after
-        ``then`` (e.g. ``die_with_parent``)."""
-        cpu = self.cpu
-
-        def run() -> None:
-            if then is not None:
-                then()
-            if cpu is not None:
-                pin_current_process(cpu)
-
-        return run
+    def pin(self, name: str, pid: int) -> None:
+        """Move every thread of the running program ``pid`` (and of the processes it started) to the
+        claimed CPU; threads it starts afterwards inherit it. Then ``observe`` it. Nothing moves when
+        no CPU was claimed. Done once the chain runs, not at its start: the programs' start-up
+        (imports, compiled-code caches, PX4's boot) uses every core meanwhile."""
+        if self.cpu is not None:
+            want = {self.cpu}
+            for _ in range(3):  # a thread started while we walk is caught by the next pass
+                moved = False
+                for tid in _tasks(pid):
+                    try:
+                        if os.sched_getaffinity(tid) != want:
+                            os.sched_setaffinity(tid, want)
+                            moved = True
+                    except OSError:  # gone meanwhile
+                        pass
+                if not moved:
+                    break
+        self.observe(name, pid)
 
     def release(self) -> None:
         if self._fd is not None:
@@ -88,7 +102,7 @@ class CpuClaim:
 
     def as_dict(self) -> dict[str, object]:
         return {"policy": self.policy, "pinned_to": self.cpu, "reason": self.reason,
-                "programs": dict(self.programs)}
+                "pinned_after_s": self.pinned_after_s, "programs": dict(self.programs)}
 
     def __enter__(self) -> "CpuClaim":
         return self
@@ -128,9 +142,25 @@ def claim_cpu(policy: CpuPolicy, lock_dir: Path | None = None) -> CpuClaim:
     return CpuClaim(policy, None, f"every CPU ({_ranges(allowed)}) is claimed by another run: not pinned")
 
 
-def pin_current_process(cpu: int) -> None:
-    """This process (and the threads and children it starts afterwards) runs on ``cpu`` only."""
-    os.sched_setaffinity(0, {cpu})
+def _tasks(pid: int) -> list[int]:
+    """The thread ids of process ``pid`` and of its descendants (Linux /proc); [] for a process that
+    is gone."""
+    out: list[int] = []
+    todo = [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            tids = [int(t) for t in os.listdir(f"/proc/{p}/task")]
+        except OSError:
+            continue
+        out += tids
+        for t in tids:
+            try:
+                with open(f"/proc/{p}/task/{t}/children", encoding="ascii") as f:
+                    todo += [int(c) for c in f.read().split()]
+            except OSError:
+                pass
+    return out
 
 
 def _allowed_cpus() -> set[int] | None:

@@ -83,13 +83,12 @@ def _free_port(kind: int) -> int:
 _ROOT = Path(__file__).resolve().parents[1]  # the repository: where ``python -m bridge.cli`` is found
 
 
-def _start(name: str, args: list[str], out: Path, cpu: CpuClaim | None = None) -> subprocess.Popen:
+def _start(name: str, args: list[str], out: Path) -> subprocess.Popen:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(_ROOT)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
     with open(out / f"{name}.stderr.txt", "w", encoding="utf-8") as err:  # the child keeps its own copy
         return subprocess.Popen([sys.executable, "-m", "bridge.cli", *args], stdout=err, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, cwd=os.getcwd(), env=env,
-                                preexec_fn=cpu.preexec(die_with_parent) if cpu is not None else die_with_parent)
+                                stdin=subprocess.DEVNULL, cwd=os.getcwd(), env=env, preexec_fn=die_with_parent)
 
 
 def _stop(p: subprocess.Popen, wait_s: float = 5.0, grace_s: float = 0.0) -> int | None:
@@ -264,6 +263,7 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
     # one CPU for the whole chain while it runs (bridge.cpu_affinity); claimed here, released at the end.
     # ``auto`` pins only a chain that gains from it; a CPU number is the user's choice, always applied.
     chain_cpu = CpuClaim(cpu, None, not_pinned) if not_pinned and not isinstance(cpu, int) else claim_cpu(cpu)
+    started = time.time() - 1.0  # file times (coarse on some file systems) against this run's start
 
     class _Stopped(Exception):
         pass
@@ -304,26 +304,24 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
         for link, (listen, forward) in proxies.items():
             procs[f"proxy_{link}"] = _start(f"proxy_{link}", [
                 "proxy", str(resolved), "--link", link, "--listen", listen, "--forward", forward,
-                "--stats", str(out / f"proxy_{link}_stats.json")], out, chain_cpu)
+                "--stats", str(out / f"proxy_{link}_stats.json")], out)
         procs["sim"] = _start("sim", ["sim", str(resolved), "--hil", sim_hil, *sim_args,
-                                      "--log", str(out / TRUTH_FILE), "--stats", str(out / "sim_stats.json")], out,
-                              chain_cpu)
+                                      "--log", str(out / TRUTH_FILE), "--stats", str(out / "sim_stats.json")], out)
         if with_autopilot:
             procs["autopilot"] = _start("autopilot", ["autopilot", "--hil", hil, "--mavlink", mav, "--scenario",
                                                       str(resolved), "--airframe", airframe,
                                                       "--seed", str(scenario.seed), "--quiet",
                                                       "--stats", str(out / "autopilot_stats.json"),
-                                                      *autopilot_args], out, chain_cpu)
+                                                      *autopilot_args], out)
         procs["offboard"] = _start("offboard", ["offboard", str(resolved), "--connect", comp_mav, "--airframe",
                                                 airframe, "--interface", interface, "--rate", f"{control_rate_hz:g}",
                                                 "--log", str(out / OFFBOARD_FILE), "--stats",
                                                 str(out / "offboard_stats.json"), "--timeout", f"{bound:g}", *(offboard_args or [])],
-                                  out, chain_cpu)
+                                  out)
         if px4 is not None:
-            px4.start(chain_cpu.preexec(die_with_parent))
-            chain_cpu.observe("px4", px4.proc.pid)
-        for name, p in procs.items():
-            chain_cpu.observe(name, p.pid)
+            px4.start()
+        for name, pid in _chain(procs, px4):  # where they start (``pin`` records where they move)
+            chain_cpu.observe(name, pid)
         off = procs["offboard"]
         while off.poll() is None:
             if time.perf_counter() - wall0 > bound + 10:
@@ -334,6 +332,11 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
                 break
             if bar.enabled:  # counting the log's rows costs; only for a bar someone sees
                 bar.update(log_row_count(out / OFFBOARD_FILE) / control_rate_hz)
+            if chain_cpu.cpu is not None and chain_cpu.pinned_after_s is None and _companion_flies(out, started):
+                # the chain runs (the companion has logged steps): now onto one CPU, start-up done
+                chain_cpu.pinned_after_s = time.perf_counter() - wall0
+                for name, pid in _chain(procs, px4):
+                    chain_cpu.pin(name, pid)
             time.sleep(0.1)
         if status == "completed" and off.returncode not in (0, None):
             if off.returncode < 0:  # killed by a signal: it died, it did not give up
@@ -393,6 +396,24 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
         given = {k: v for k, v in (("offboard", comp), ("sim_truth", truth)) if v}
         _write_report(out, summary, log, figures=figures, run_logs=given)
     return RunResult(out, summary, summary["exit_code"], log)
+
+
+def _chain(procs: dict[str, subprocess.Popen], px4: Any) -> list[tuple[str, int]]:
+    """(name, pid) of every program of the chain started here, PX4 included."""
+    out = [(name, p.pid) for name, p in procs.items()]
+    if px4 is not None and px4.proc is not None:
+        out.append(("px4", px4.proc.pid))
+    return out
+
+
+def _companion_flies(out: Path, since: float) -> bool:
+    """The companion has logged controller steps since ``since`` (``time.time()``; a reused run
+    directory holds an old log): every program of the chain is past its start-up."""
+    try:
+        st = os.stat(out / OFFBOARD_FILE)
+    except OSError:
+        return False
+    return st.st_size > 0 and st.st_mtime >= since
 
 
 def _read_if_there(path: Path) -> dict[str, np.ndarray]:

@@ -8,7 +8,6 @@ import signal
 import subprocess
 import sys
 import textwrap
-import time
 
 import pytest
 
@@ -84,29 +83,53 @@ def test_a_claim_held_by_another_process_is_respected_and_freed_when_that_proces
         holder.stdout.close()
 
 
-def test_a_program_started_with_the_claim_runs_on_that_cpu_only(tmp_path):
-    claim = claim_cpu(ALLOWED[-1], tmp_path)
-    # ``then`` (here: a process group of its own) runs too, before the pin
-    out = subprocess.run([sys.executable, "-c",
-                          "import os; print(sorted(os.sched_getaffinity(0)), os.getpgrp() == os.getpid())"],
-                         capture_output=True, text=True, timeout=30,
-                         preexec_fn=claim.preexec(lambda: os.setpgid(0, 0)))
-    assert out.stdout.strip() == f"[{ALLOWED[-1]}] True"
-    unpinned = subprocess.run([sys.executable, "-c", "import os; print(sorted(os.sched_getaffinity(0)))"],
-                              capture_output=True, text=True, timeout=30,
-                              preexec_fn=claim_cpu("off", tmp_path).preexec())
-    assert unpinned.stdout.strip() == str(ALLOWED)
+CHILD = textwrap.dedent("""
+    import os, subprocess, sys, threading, time
+    def cpus():  # the union over this process's threads
+        out = set()
+        for t in os.listdir("/proc/self/task"):
+            out |= os.sched_getaffinity(int(t))
+        return sorted(out)
+    for _ in range(3):
+        threading.Thread(target=time.sleep, args=(30,), daemon=True).start()
+    grandchild = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    print(grandchild.pid, flush=True)
+    sys.stdin.readline()  # pinned meanwhile
+    threading.Thread(target=time.sleep, args=(30,), daemon=True).start()
+    print(cpus(), flush=True)
+    grandchild.kill()
+""")
 
 
-def test_observe_reads_back_what_the_os_lets_a_program_run_on(tmp_path):
-    claim = claim_cpu(ALLOWED[0], tmp_path)
-    p = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(5)"], preexec_fn=claim.preexec())
+def test_pin_moves_every_thread_and_child_of_a_running_program_and_later_threads_inherit_it(tmp_path):
+    cpu = ALLOWED[-1]
+    claim = claim_cpu(cpu, tmp_path)
+    p = subprocess.Popen([sys.executable, "-c", CHILD], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
-        time.sleep(0.05)
-        claim.observe("sleeper", p.pid)
-        assert claim.as_dict()["programs"] == {"sleeper": [ALLOWED[0]]}
+        grandchild = int(p.stdout.readline())
+        claim.observe("before", p.pid)
+        assert claim.programs["before"] == ALLOWED  # started where the scheduler likes
+        claim.pin("program", p.pid)
+        assert claim.programs["program"] == [cpu]  # all 5 threads and the grandchild, read back
+        assert sorted(os.sched_getaffinity(grandchild)) == [cpu]
+        p.stdin.write("\n")
+        p.stdin.flush()
+        assert p.stdout.readline().strip() == str([cpu])  # a thread started after the pin: the same CPU
     finally:
         p.kill()
         p.wait(10)
+        p.stdin.close()
+        p.stdout.close()
     claim.observe("gone", p.pid)  # a program that has exited is left out, not an error
     assert "gone" not in claim.programs
+
+
+def test_an_unclaimed_pin_moves_nothing_and_still_records_where_the_program_runs(tmp_path):
+    claim = claim_cpu("off", tmp_path)
+    p = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(5)"])
+    try:
+        claim.pin("sleeper", p.pid)
+        assert claim.as_dict()["programs"] == {"sleeper": ALLOWED} and claim.as_dict()["pinned_to"] is None
+    finally:
+        p.kill()
+        p.wait(10)

@@ -230,12 +230,13 @@ def test_a_signal_to_quadlink_run_stops_every_child_and_leaves_a_summary(tmp_pat
 
 
 def test_concurrent_mock_runs_each_run_on_a_cpu_of_their_own(runs):
-    """A lockstep chain runs on one CPU (bridge.cpu_affinity); two at once take different CPUs, read
-    back from the OS for every program."""
+    """A lockstep chain runs on one CPU once it flies (bridge.cpu_affinity); two at once take different
+    CPUs, read back from the OS for every program."""
     claims = [runs[k].summary["cpu"] for k in ("mock", "mock2")]
     for c in claims:
         assert c["policy"] == "auto" and set(c["programs"]) == {"sim", "autopilot", "offboard"}
-        if c["pinned_to"] is not None:
+        if c["pinned_to"] is not None:  # moved once the companion flew, every thread of every program
+            assert c["pinned_after_s"] is not None and c["pinned_after_s"] > 0, c
             assert all(cpus == [c["pinned_to"]] for cpus in c["programs"].values()), c
         else:  # another quadlink run on this machine held every CPU, or there is one CPU
             assert "claimed by another run" in c["reason"] or "one CPU only" in c["reason"], c

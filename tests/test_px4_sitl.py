@@ -85,14 +85,15 @@ def test_each_readme_px4_command_flies_section_5_3_through_px4(k: int, tmp_path:
     assert s.get("status") == "completed" and not s.get("crashed"), detail
     if not attach:
         assert (tmp_path / "px4.out").stat().st_size > 0 and (tmp_path / "px4.ulg").exists(), detail
-    # the chain's CPU (bridge.cpu_affinity): a lockstep PX4 quadlink starts shares one CPU with the
-    # simulator and the companion; a free-running or an attached PX4 is left where it is
+    # the chain's CPU (bridge.cpu_affinity): a lockstep PX4 quadlink starts moves onto one CPU with the
+    # simulator and the companion once the companion flies; a free-running or attached PX4 stays put
     cpu = s["cpu"]
     if attach or "--free-run" in cmd:
         assert cpu["pinned_to"] is None and ("outside quadlink" if attach else "--free-run") in cpu["reason"], cpu
     else:
         assert {"px4", "sim", "offboard"} <= set(cpu["programs"]), cpu
-        if cpu["pinned_to"] is not None:
+        if cpu["pinned_to"] is not None:  # all of PX4's threads too, once the companion flew
+            assert cpu["pinned_after_s"] is not None, cpu
             assert all(cpus == [cpu["pinned_to"]] for cpus in cpu["programs"].values()), cpu
     fe, rms = s["final_position_error_m"], s["rms_position_error_m"]
     actuators = s["interface"] == "actuators"
