@@ -682,49 +682,52 @@ def _join_logs(scenario: Scenario, out: Path, control_rate_hz: float, *,
         offset = clock_offset_us(truth)
         omega_max = scenario.vehicle.motor.omega_max_rad_s
         idx = {c: i for i, c in enumerate(cols)}
-        # The truth the companion's measurement came from: the HIL step at its time_usec.
-        js = np.searchsorted(t_truth, comp["time_usec"][flying] - offset, side="right") - 1
-        vel6 = np.column_stack([truth[c] for c in ("vx_m_s", "vy_m_s", "vz_m_s", "p_rad_s", "q_rad_s", "r_rad_s")])
-        row = np.full(len(cols), np.nan)
-        from_truth = [(idx[c], c) for c in std + motor_cols if c in truth and c != "time_usec"]
-        wind_cols = [(i, c) for i, c in from_truth if c.startswith("wind_")]
-        for pos, k in enumerate(flying):
-            j = int(js[pos])
-            if j < 0:
-                continue
-            row[:] = np.nan
-            row[0] = comp["t_s"][k]
-            for i, c in from_truth:
-                row[i] = truth[c][j]
-            if pos == 0 and pos + 1 < len(flying):
-                # the first row carries the wind of the first step, as an in-process log's does
-                for i, c in wind_cols:
-                    row[i] = truth[c][min(j + 1, len(t_truth) - 1)]
-            for a in ("x", "y", "z"):
-                row[idx[f"{a}_ref_m"]] = comp[f"{a}_ref_m"][k]
-                row[idx[f"e{a}_m"]] = row[idx[f"{a}_m"]] - comp[f"{a}_ref_m"][k]
-                if f"v{a}_ref_m_s" in comp:
-                    row[idx[f"v{a}_ref_m_s"]] = comp[f"v{a}_ref_m_s"][k]
-            if "psi_ref_rad" in comp:
-                row[idx["psi_ref_rad"]] = comp["psi_ref_rad"][k]
-            for c in ("phi_d_rad", "theta_d_rad"):
-                if c in comp:
-                    row[idx[c]] = comp[c][k]
-            for c in ("U1_N", "U2_N", "U3_N", "U4_N_m"):
-                row[idx[c]] = comp[c][k]
-            for c, name in zip(tel, tel_cols):
-                row[idx[name]] = comp[c][k]
-            for i in range(1, n + 1):
-                u = comp.get(f"u_{i}")
-                if u is not None:
-                    row[idx[f"omega_ref_{i}_rad_s"]] = u[k] * omega_max
-                    row[idx[f"sat_motor_{i}"]] = 1.0 if (u[k] <= 0.0 or u[k] >= 1.0) else 0.0
-            if delta_cols and pos + 1 < len(flying) and js[pos + 1] > j:
-                j2 = int(js[pos + 1])
-                acc = (vel6[j2] - vel6[j]) / ((t_truth[j2] - t_truth[j]) * 1e-6)
-                for ch, (dc, mc) in enumerate(zip(delta_cols, model)):
-                    row[idx[dc]] = acc[ch] - comp[mc][k]
-            writer.write_row(row)
+        # The truth the companion's measurement came from: the HIL step at its time_usec. Steps before
+        # the first truth row (none in practice) are left out. Column by column over all rows at once:
+        # the same element-wise arithmetic as one row at a time, so the same bytes.
+        js_all = np.searchsorted(t_truth, comp["time_usec"][flying] - offset, side="right") - 1
+        keep = js_all >= 0
+        ks, js = flying[keep], js_all[keep]
+        block = np.full((len(ks), len(cols)), np.nan)
+        block[:, 0] = comp["t_s"][ks]
+        for c in std + motor_cols:
+            if c in truth and c != "time_usec":
+                block[:, idx[c]] = truth[c][js]
+        if len(flying) > 1 and keep[0]:
+            # the first row carries the wind of the first step, as an in-process log's does
+            for c in std:
+                if c.startswith("wind_") and c in truth:
+                    block[0, idx[c]] = truth[c][min(int(js[0]) + 1, len(t_truth) - 1)]
+        for a in ("x", "y", "z"):
+            ref = comp[f"{a}_ref_m"][ks]
+            block[:, idx[f"{a}_ref_m"]] = ref
+            block[:, idx[f"e{a}_m"]] = block[:, idx[f"{a}_m"]] - ref
+            if f"v{a}_ref_m_s" in comp:
+                block[:, idx[f"v{a}_ref_m_s"]] = comp[f"v{a}_ref_m_s"][ks]
+        for c in ("psi_ref_rad", "phi_d_rad", "theta_d_rad"):
+            if c in comp:
+                block[:, idx[c]] = comp[c][ks]
+        for c in ("U1_N", "U2_N", "U3_N", "U4_N_m"):
+            block[:, idx[c]] = comp[c][ks]
+        for c, name in zip(tel, tel_cols):
+            block[:, idx[name]] = comp[c][ks]
+        for i in range(1, n + 1):
+            u = comp.get(f"u_{i}")
+            if u is not None:
+                uk = u[ks]
+                block[:, idx[f"omega_ref_{i}_rad_s"]] = uk * omega_max
+                block[:, idx[f"sat_motor_{i}"]] = np.where((uk <= 0.0) | (uk >= 1.0), 1.0, 0.0)
+        if delta_cols:
+            # delta_c: the mean true acceleration over the companion's next step (the next flying step's
+            # HIL step, when it is a later one) minus the controller's model acceleration
+            nxt = np.append(js_all[1:], -1)[keep]  # the next flying step's truth row; none for the last
+            has = nxt > js
+            j1, j2 = js[has], nxt[has]
+            vel6 = np.column_stack([truth[c] for c in ("vx_m_s", "vy_m_s", "vz_m_s", "p_rad_s", "q_rad_s", "r_rad_s")])
+            acc = (vel6[j2] - vel6[j1]) / ((t_truth[j2] - t_truth[j1]) * 1e-6)[:, None]
+            for ch, (dc, mc) in enumerate(zip(delta_cols, model)):
+                block[has, idx[dc]] = acc[:, ch] - comp[mc][ks[has]]
+        writer.write_rows(block)
     finally:
         writer.close()
     return crashed

@@ -244,3 +244,27 @@ def test_concurrent_mock_runs_each_run_on_a_cpu_of_their_own(runs):
     assert len(set(pinned)) == len(pinned)
     if len(os.sched_getaffinity(0)) >= 2:
         assert pinned
+
+
+def test_the_joined_log_is_the_truth_at_each_companion_step(runs):
+    """log.f64 row by row (bridge.mock_run._join_logs, which fills it column by column): for each step
+    the companion flew, the truth of the HIL step its measurement came from, its reference and command,
+    and delta_c = the mean true acceleration over its next step minus the controller's model one."""
+    out, sc = runs["mock"].out_dir, runs["scenario"]
+    truth, comp, log = read_log(out / "sim_truth.f64"), read_log(out / "offboard.f64"), read_log(out / "log.f64")
+    flying = np.flatnonzero((comp["t_s"] >= -1e-9) & (comp["t_s"] <= sc.duration_s + 1e-9))
+    js = np.searchsorted(truth["time_usec"], comp["time_usec"][flying], side="right") - 1
+    assert (js >= 0).all() and len(log["t_s"]) == len(flying)
+    omega_max = sc.vehicle.motor.omega_max_rad_s
+    vel = ("vx_m_s", "vy_m_s", "vz_m_s", "p_rad_s", "q_rad_s", "r_rad_s")
+    for pos in sorted({1, 2, len(flying) // 3, len(flying) // 2, len(flying) - 2}):
+        k, j, j2 = flying[pos], js[pos], js[pos + 1]
+        assert log["t_s"][pos] == comp["t_s"][k]
+        assert log["x_m"][pos] == truth["x_m"][j] and log["omega_2_rad_s"][pos] == truth["omega_2_rad_s"][j]
+        assert log["ez_m"][pos] == truth["z_m"][j] - comp["z_ref_m"][k]
+        assert log["omega_ref_3_rad_s"][pos] == comp["u_3"][k] * omega_max
+        assert log["sat_motor_3"][pos] == (1.0 if not 0.0 < comp["u_3"][k] < 1.0 else 0.0)
+        assert j2 > j
+        acc = (truth[vel[2]][j2] - truth[vel[2]][j]) / ((truth["time_usec"][j2] - truth["time_usec"][j]) * 1e-6)
+        assert log["delta_z"][pos] == acc - comp["model_acc_z"][k]
+    assert np.isnan(log["delta_z"][-1])  # the last step has no next one
