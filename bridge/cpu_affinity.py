@@ -13,8 +13,9 @@ for the chain").
 Concurrent runs (a campaign, a test session) must not pile onto one core:
 ``auto`` claims a CPU with a lock file (``flock``, released when the run's
 parent process exits, however it exits), the first free one among the CPUs
-this process may use; when every CPU is claimed the run is not pinned and the
-scheduler places it. ``off`` never pins; a number pins to that CPU without a
+this process may use, the idlest since the run started first (so a core kept
+busy by other work is avoided); when every CPU is claimed the run is not
+pinned and the scheduler places it. ``off`` never pins; a number pins to that CPU without a
 claim (the user's choice, e.g. a core kept free with ``isolcpus``).
 
 Only the OS facts live here; which runs pin is ``bridge.mock_run``'s call.
@@ -26,9 +27,10 @@ import fcntl
 import os
 import tempfile
 from dataclasses import dataclass, field
+from collections.abc import Sequence
 from pathlib import Path
 
-__all__ = ["CpuPolicy", "CpuClaim", "parse_cpu_policy", "claim_cpu"]
+__all__ = ["CpuPolicy", "CpuClaim", "parse_cpu_policy", "claim_cpu", "cpu_idle_ticks", "idlest_first"]
 
 CpuPolicy = str | int  # "auto", "off" or a CPU number
 
@@ -111,8 +113,9 @@ class CpuClaim:
         self.release()
 
 
-def claim_cpu(policy: CpuPolicy, lock_dir: Path | None = None) -> CpuClaim:
-    """The CPU for one lockstep chain under ``policy`` (module docstring). Never raises for a host
+def claim_cpu(policy: CpuPolicy, lock_dir: Path | None = None, prefer: Sequence[int] = ()) -> CpuClaim:
+    """The CPU for one lockstep chain under ``policy`` (module docstring): under ``auto`` the first
+    free one in ``prefer`` order (e.g. ``idlest_first``), then by number. Never raises for a host
     that cannot pin (no ``sched_setaffinity``, one CPU, no lock directory): the claim says why not."""
     if policy == "off":
         return CpuClaim(policy, None, "off (--cpu off)")
@@ -128,7 +131,8 @@ def claim_cpu(policy: CpuPolicy, lock_dir: Path | None = None) -> CpuClaim:
         d.mkdir(mode=0o700, exist_ok=True)
     except OSError as e:
         return CpuClaim(policy, None, f"no lock directory {d}: {e.strerror or e}")
-    for cpu in sorted(allowed):
+    order = [c for c in prefer if c in allowed] + sorted(allowed - set(prefer))
+    for cpu in order:
         try:
             fd = os.open(d / f"cpu{cpu}.lock", os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o600)
         except OSError as e:
@@ -138,8 +142,31 @@ def claim_cpu(policy: CpuPolicy, lock_dir: Path | None = None) -> CpuClaim:
         except OSError:
             os.close(fd)  # another run has this CPU
             continue
-        return CpuClaim(policy, cpu, f"CPU {cpu}, the first free one of {_ranges(allowed)}", fd)
+        return CpuClaim(policy, cpu, f"CPU {cpu}, the first free one of {_ranges(allowed)}"
+                                     f"{' (idlest first)' if prefer else ''}", fd)
     return CpuClaim(policy, None, f"every CPU ({_ranges(allowed)}) is claimed by another run: not pinned")
+
+
+def cpu_idle_ticks() -> dict[int, int]:
+    """Idle time so far of each CPU (idle + iowait, in clock ticks, from /proc/stat); {} where the
+    kernel does not say."""
+    out: dict[int, int] = {}
+    try:
+        with open("/proc/stat", encoding="ascii") as f:
+            for line in f:
+                name, *fields = line.split()
+                if name.startswith("cpu") and name[3:].isdigit() and len(fields) >= 5:
+                    out[int(name[3:])] = int(fields[3]) + int(fields[4])
+    except (OSError, ValueError):
+        return {}
+    return out
+
+
+def idlest_first(since: dict[int, int], now: dict[int, int] | None = None) -> list[int]:
+    """The CPUs by idle time between two ``cpu_idle_ticks`` readings, the idlest first (then by
+    number): a CPU kept busy by other work meanwhile comes last."""
+    now = cpu_idle_ticks() if now is None else now
+    return sorted((c for c in now if c in since), key=lambda c: (-(now[c] - since[c]), c))
 
 
 def _tasks(pid: int) -> list[int]:

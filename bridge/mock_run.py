@@ -65,7 +65,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from .cpu_affinity import CpuClaim, CpuPolicy, claim_cpu
+from .cpu_affinity import CpuClaim, CpuPolicy, claim_cpu, cpu_idle_ticks, idlest_first
 from .faults import LinkFaultConfig
 from .logging import (LOG_FILE, OFFBOARD_FILE, TRUTH_FILE, LogWriter, log_row_count, read_last_row, read_log,
                       standard_columns)
@@ -260,9 +260,13 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
     bar = Progress(scenario.duration_s, f"{scenario.name}/{scenario.controller.name} ({mode})", progress)
     wall0 = time.perf_counter()
     codes: dict[str, int | None] = {}
-    # one CPU for the whole chain while it runs (bridge.cpu_affinity); claimed here, released at the end.
+    # One CPU for the whole chain once it flies (bridge.cpu_affinity), claimed then, released at the end.
     # ``auto`` pins only a chain that gains from it; a CPU number is the user's choice, always applied.
-    chain_cpu = CpuClaim(cpu, None, not_pinned) if not_pinned and not isinstance(cpu, int) else claim_cpu(cpu)
+    pin_wanted = isinstance(cpu, int) or (cpu != "off" and not not_pinned)
+    chain_cpu = CpuClaim(cpu, None, "off (--cpu off)" if cpu == "off" else
+                         not_pinned or "the run ended before the companion flew: not pinned")
+    pin_tried = False
+    idle0 = cpu_idle_ticks() if pin_wanted else {}
     started = time.time() - 1.0  # file times (coarse on some file systems) against this run's start
 
     class _Stopped(Exception):
@@ -332,9 +336,15 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
                 break
             if bar.enabled:  # counting the log's rows costs; only for a bar someone sees
                 bar.update(log_row_count(out / OFFBOARD_FILE) / control_rate_hz)
-            if chain_cpu.cpu is not None and chain_cpu.pinned_after_s is None and _companion_flies(out, started):
-                # the chain runs (the companion has logged steps): now onto one CPU, start-up done
-                chain_cpu.pinned_after_s = time.perf_counter() - wall0
+            if pin_wanted and not pin_tried and _companion_flies(out, started):
+                # the chain runs (the companion has logged steps): now onto one CPU, start-up done; the
+                # CPU left idlest meanwhile first (another job's core comes last)
+                pin_tried = True
+                seen = chain_cpu.programs
+                chain_cpu = claim_cpu(cpu, prefer=idlest_first(idle0))
+                chain_cpu.programs.update(seen)
+                if chain_cpu.cpu is not None:
+                    chain_cpu.pinned_after_s = time.perf_counter() - wall0
                 for name, pid in _chain(procs, px4):
                     chain_cpu.pin(name, pid)
             time.sleep(0.1)

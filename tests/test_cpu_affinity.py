@@ -11,7 +11,7 @@ import textwrap
 
 import pytest
 
-from bridge.cpu_affinity import claim_cpu, parse_cpu_policy
+from bridge.cpu_affinity import claim_cpu, cpu_idle_ticks, idlest_first, parse_cpu_policy
 
 ALLOWED = sorted(os.sched_getaffinity(0))
 
@@ -133,3 +133,27 @@ def test_an_unclaimed_pin_moves_nothing_and_still_records_where_the_program_runs
     finally:
         p.kill()
         p.wait(10)
+
+
+def test_the_idlest_cpu_since_a_reading_comes_first_and_a_claim_tries_that_order(tmp_path):
+    assert idlest_first({0: 100, 1: 100, 2: 100}, {0: 150, 1: 190, 2: 150}) == [1, 0, 2]
+    if len(ALLOWED) < 2:
+        return
+    last = ALLOWED[-1]
+    claim = claim_cpu("auto", tmp_path, prefer=[last])
+    assert claim.cpu == last and "idlest first" in claim.reason
+    claim.release()
+
+
+def test_a_cpu_kept_busy_by_other_work_comes_last(tmp_path):
+    """Read from the kernel: a process spinning on one CPU for 0.6 s leaves that CPU the least idle."""
+    if len(ALLOWED) < 2:
+        assert len(cpu_idle_ticks()) >= 1
+        return
+    busy = ALLOWED[0]
+    before = cpu_idle_ticks()
+    spin = subprocess.Popen([sys.executable, "-c", "import time\nt = time.time()\nwhile time.time() - t < 0.6: pass"],
+                            preexec_fn=lambda: os.sched_setaffinity(0, {busy}))
+    spin.wait(30)
+    order = idlest_first(before)
+    assert set(order) >= set(ALLOWED) and order[-1] == busy, (order, before, cpu_idle_ticks())
