@@ -612,7 +612,7 @@ def inprocess_runs(sc: Any, seconds: float, quick: bool) -> dict[str, Any]:
     return res
 
 
-def mock_run(scenario_path: str, seconds: float | None, cpu: str = "auto") -> dict[str, Any]:
+def mock_run(scenario_path: str, seconds: float | None, cpu: str = "off") -> dict[str, Any]:
     """A short --mode mock run: chain and whole-run real-time factors, step costs, lockstep wait.
     ``cpu``: the chain's CPU policy (bridge.cpu_affinity; the bench compares auto with off)."""
     from .mock_run import run_mock
@@ -651,7 +651,7 @@ def mock_run(scenario_path: str, seconds: float | None, cpu: str = "auto") -> di
     return out
 
 
-def px4_run(launcher: str, seconds: float, version: str = "v1.15", cpu: str = "auto") -> dict[str, Any]:
+def px4_run(launcher: str, seconds: float, version: str = "v1.15", cpu: str = "off") -> dict[str, Any]:
     """A short lockstep flight through real PX4 SITL (paper_px4, rates interface, gated companion): the
     run's real-time factor and quadlink's share of a lockstep step.
 
@@ -684,7 +684,8 @@ def px4_run(launcher: str, seconds: float, version: str = "v1.15", cpu: str = "a
 
 def _median_run(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Of several runs, the one with the median chain real-time factor (the others' factors beside it)."""
-    ok = sorted((r for r in runs if r.get("real_time_factor")), key=lambda r: r["real_time_factor"])
+    ok = sorted((r for r in runs if r.get("status") == "completed" and r.get("real_time_factor")),
+                key=lambda r: r["real_time_factor"])
     if not ok:
         return dict(runs[0])
     out = dict(ok[(len(ok) - 1) // 2])
@@ -803,17 +804,20 @@ def run_bench(*, quick: bool = False, scenario: str = "scenarios/paper_simulink.
                                "companion_processing_us_p99": _percentile(busy, 99) if busy else None,
                                "udp_round_trip_us": res["socket_limit"]["udp_round_trip_us"]}
 
-    # The chain on one CPU (the default) and wherever the scheduler puts it, interleaved: the pinning's
-    # gain (bridge.cpu_affinity) is a ratio of this run, whatever the machine's load.
-    log("mock runs, the chain on one CPU and unpinned ...")
-    pinned, unpinned = [], []
+    # The chain where the scheduler puts it (the default) and, in the full bench, on one CPU (--cpu auto),
+    # interleaved: the pinning's gain (bridge.cpu_affinity) is a ratio of this run, whatever the load.
+    log("mock runs" + ("" if quick else ", unpinned and on one CPU") + " ...")
+    unpinned, pinned = [], []
     for _ in range(1 if quick else 2):
-        pinned.append(mock_run(mock_scenario, 1.0 if quick else None, cpu="auto"))
         unpinned.append(mock_run(mock_scenario, 1.0 if quick else None, cpu="off"))
-    res["mock"] = mock = _median_run(pinned)
-    res["mock_unpinned"] = _median_run(unpinned)
-    if mock.get("real_time_factor") and res["mock_unpinned"].get("real_time_factor"):
-        mock["pinning_speedup"] = mock["real_time_factor"] / res["mock_unpinned"]["real_time_factor"]
+        if not quick:
+            pinned.append(mock_run(mock_scenario, None, cpu="auto"))
+    res["mock"] = mock = _median_run(unpinned)
+    if pinned:
+        res["mock_pinned"] = mp = _median_run(pinned)
+        if (mp.get("real_time_factor") and mock.get("real_time_factor")
+                and all((r.get("cpu") or {}).get("pinned_to") is not None for r in pinned)):
+            mp["pinning_speedup"] = mp["real_time_factor"] / mock["real_time_factor"]
     res["offboard_latency"]["mock_lockstep_wait_ms_mean"] = mock.get("lockstep_wait_ms_mean")
     res["offboard_latency"]["mock_lockstep_wait_ms_max"] = mock.get("lockstep_wait_ms_max")
 
@@ -834,13 +838,15 @@ def run_bench(*, quick: bool = False, scenario: str = "scenarios/paper_simulink.
     launcher = default_launcher()
     if launcher is not None and not quick:
         log("PX4 SITL lockstep run ...")
-        for key, cpu in (("px4", "auto"), ("px4_unpinned", "off")):
+        for key, cpu in (("px4", "off"), ("px4_pinned", "auto")):
             try:
                 res[key] = px4_run(str(launcher), 10.0, cpu=cpu)
             except Exception as exc:  # PX4 is a fixture outside quadlink: a failed start is reported, not fatal
                 res[key] = {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
-        if res["px4"].get("real_time_factor") and res["px4_unpinned"].get("real_time_factor"):
-            res["px4"]["pinning_speedup"] = res["px4"]["real_time_factor"] / res["px4_unpinned"]["real_time_factor"]
+        if (res["px4"].get("real_time_factor") and res["px4_pinned"].get("real_time_factor")
+                and (res["px4_pinned"].get("cpu") or {}).get("pinned_to") is not None):
+            res["px4_pinned"]["pinning_speedup"] = (res["px4_pinned"]["real_time_factor"]
+                                                    / res["px4"]["real_time_factor"])
     log("whole in-process run, with and without figures ...")
     res["whole_run"] = whole_run(scenario, 1 if quick else 3)
     rss = peak_rss()
@@ -887,16 +893,18 @@ def table_rows(r: dict[str, Any]) -> list[tuple[str, str, str]]:
     rows.append(("in-process compiled, px4_pid", _fmt(ip["real_time_factor_px4_pid"], "x RT", 1),
                  f"{ip['real_time_factor_px4_pid'] / ip['real_time_factor']:.2f}x the robust run"))
     rows += [
-        ("--mode mock chain (ci_smoke), on one CPU", _fmt(mk["real_time_factor"], "x RT", 2),
+        ("--mode mock chain (ci_smoke)", _fmt(mk["real_time_factor"], "x RT", 2),
          f"whole run {_fmt(mk['run_real_time_factor'], 'x', 2)} (start-up included), "
          f"{_fmt(mk['step_wall_us'], ' us', 0)} a HIL step"),
     ]
-    mu = r.get("mock_unpinned")
-    if mu:
-        rows.append(("--mode mock chain, unpinned (--cpu off)", _fmt(mu["real_time_factor"], "x RT", 2),
-                     f"on one CPU the chain is {_fmt(mk.get('pinning_speedup'), 'x', 2)} as fast "
-                     f"(interleaved runs: {', '.join(_fmt(x, '', 2) for x in mk.get('real_time_factors', []))} "
-                     f"against {', '.join(_fmt(x, '', 2) for x in mu.get('real_time_factors', []))})"))
+    mp = r.get("mock_pinned")
+    if mp:
+        rows.append(("--mode mock chain on one CPU (--cpu auto)", _fmt(mp["real_time_factor"], "x RT", 2),
+                     (f"{_fmt(mp.get('pinning_speedup'), 'x', 2)} the unpinned chain "
+                      if mp.get("pinning_speedup") else
+                      "no ratio: not every --cpu auto run was pinned (every CPU claimed by other runs) ")
+                     + f"(interleaved runs: {', '.join(_fmt(x, '', 2) for x in mp.get('real_time_factors', []))} "
+                     f"against {', '.join(_fmt(x, '', 2) for x in mk.get('real_time_factors', []))})"))
     if "floor" in r:
         fl = r["floor"]
         rows.append(("codec + socket floor of the chain", _fmt(fl["real_time_factor"], "x RT", 1),
@@ -908,11 +916,11 @@ def table_rows(r: dict[str, Any]) -> list[tuple[str, str, str]]:
     if px and px.get("status") != "failed":
         rows.append((f"PX4 {px['version']} lockstep chain (paper_px4)", _fmt(px["real_time_factor"], "x RT", 2),
                      f"{_fmt(px['step_wall_us'], ' us', 0)} a 4 ms step, PX4 answers in {_fmt(px['px4_answer_us'], ' us', 0)}"))
-        pu = r.get("px4_unpinned")
-        if pu and pu.get("status") != "failed":
-            rows.append(("PX4 lockstep chain, unpinned (--cpu off)", _fmt(pu["real_time_factor"], "x RT", 2),
-                         f"on one CPU {_fmt(px.get('pinning_speedup'), 'x', 2)} as fast; simulator CPU "
-                         f"{_fmt(pu['simulator_cpu_per_step_us'], ' us', 0)} a step unpinned"))
+        pp = r.get("px4_pinned")
+        if pp and pp.get("status") != "failed":
+            rows.append(("PX4 lockstep chain on one CPU (--cpu auto)", _fmt(pp["real_time_factor"], "x RT", 2),
+                         f"{_fmt(pp.get('pinning_speedup'), 'x', 2)} the unpinned chain; simulator CPU "
+                         f"{_fmt(pp['simulator_cpu_per_step_us'], ' us', 0)} a step on one CPU"))
         # the CPU share is the comparable figure: the span from PX4's answer to our send returned holds
         # PX4's own work whenever PX4 runs inside that send (always, on one CPU: docs/px4.md)
         rows.append(("quadlink's share of a PX4 lockstep step (simulator CPU)",

@@ -64,10 +64,10 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--mixer", choices=("quad_x", "quad_w"), default="quad_x",
                      help="px4 mode, actuators interface: the mixer of the attached PX4's airframe "
                           "(quad_x: quadlink's airframe; quad_w: PX4's iris)")
-    run.add_argument("--cpu", default="auto", metavar="auto|off|N",
-                     help="mock/px4 mode: the CPU the lockstep chain runs on (default auto: a free CPU, claimed "
-                          "for the run, when the chain is lockstep and unpaced; off: wherever the scheduler "
-                          "puts it; N: that CPU)")
+    run.add_argument("--cpu", default="off", metavar="off|auto|N",
+                     help="mock/px4 mode: where the lockstep chain runs once it flies (default off: wherever the "
+                          "scheduler puts it; auto: one free CPU, claimed for the run, ~1.3x as fast here; N: "
+                          "CPU N). auto and N are opt-in: docs/architecture.md, 'One CPU for the chain'")
     run.add_argument("--no-progress", action="store_true", help="no progress bar even on a terminal")
     run.add_argument("--no-figures", action="store_true",
                      help="write the report without its PNG figures (the log keeps every series)")
@@ -177,8 +177,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         from .cpu_affinity import parse_cpu_policy
         from .runner import run_inprocess
 
-        try:
-            cpu = parse_cpu_policy(args.cpu)
+        try:  # only the MAVLink modes start programs to place
+            cpu = parse_cpu_policy(args.cpu) if args.mode != "inprocess" else "off"
         except ValueError as e:
             print(f"quadlink: --cpu: {e}", file=sys.stderr)
             return EXIT_BAD_INPUT

@@ -11,8 +11,8 @@ So a lockstep, unpaced run moves its programs to one CPU once they run
 for the chain").
 
 Concurrent runs (a campaign, a test session) must not pile onto one core:
-``auto`` claims a CPU with a lock file (``flock``, released when the run's
-parent process exits, however it exits), the first free one among the CPUs
+``auto`` claims a CPU with a lock file (``flock`` in ``default_lock_dir()``,
+released at the run's end and, whatever happens, when its process exits), the first free one among the CPUs
 this process may use, the idlest since the run started first (so a core kept
 busy by other work is avoided); when every CPU is claimed the run is not
 pinned and the scheduler places it. ``off`` never pins; a number pins to that CPU without a
@@ -30,7 +30,8 @@ from dataclasses import dataclass, field
 from collections.abc import Sequence
 from pathlib import Path
 
-__all__ = ["CpuPolicy", "CpuClaim", "parse_cpu_policy", "claim_cpu", "cpu_idle_ticks", "idlest_first"]
+__all__ = ["CpuPolicy", "CpuClaim", "parse_cpu_policy", "claim_cpu", "default_lock_dir", "cpu_idle_ticks",
+           "idlest_first"]
 
 CpuPolicy = str | int  # "auto", "off" or a CPU number
 
@@ -62,6 +63,7 @@ class CpuClaim:
     reason: str
     _fd: int | None = None
     programs: dict[str, list[int]] = field(default_factory=dict)  # what each started program may run on
+    failed: list[str] = field(default_factory=list)  # programs ``pin`` could not move
 
     pinned_after_s: float | None = None  # wall time from the chain's start to its pin (None: not pinned)
 
@@ -77,6 +79,18 @@ class CpuClaim:
         if cpus:
             self.programs[name] = sorted(cpus)
 
+    def unpin(self, name: str, pid: int) -> None:
+        """Give program ``pid``'s threads back every CPU this process may use (the end of the chain:
+        what is left of it, and its reaping, runs wherever the scheduler likes)."""
+        allowed = _allowed_cpus()
+        if self.cpu is None or not allowed:
+            return
+        for tid in _tasks(pid):
+            try:
+                os.sched_setaffinity(tid, allowed)
+            except (OSError, ValueError):
+                pass
+
     def pin(self, name: str, pid: int) -> None:
         """Move every thread of the running program ``pid`` (and of the processes it started) to the
         claimed CPU; threads it starts afterwards inherit it. Then ``observe`` it. Nothing moves when
@@ -91,11 +105,15 @@ class CpuClaim:
                         if os.sched_getaffinity(tid) != want:
                             os.sched_setaffinity(tid, want)
                             moved = True
-                    except OSError:  # gone meanwhile
+                    except (OSError, ValueError):  # gone meanwhile, or not ours to move (read back below)
                         pass
                 if not moved:
                     break
         self.observe(name, pid)
+        seen = self.programs.get(name)
+        if self.cpu is not None and seen is not None and seen != [self.cpu]:
+            self.failed.append(name)
+            self.reason += f"; {name} could not be moved (it may use CPUs {seen})"
 
     def release(self) -> None:
         if self._fd is not None:
@@ -104,7 +122,8 @@ class CpuClaim:
 
     def as_dict(self) -> dict[str, object]:
         return {"policy": self.policy, "pinned_to": self.cpu, "reason": self.reason,
-                "pinned_after_s": self.pinned_after_s, "programs": dict(self.programs)}
+                "pinned_after_s": self.pinned_after_s, "programs": dict(self.programs),
+                "not_moved": list(self.failed)}
 
     def __enter__(self) -> "CpuClaim":
         return self
@@ -123,10 +142,13 @@ def claim_cpu(policy: CpuPolicy, lock_dir: Path | None = None, prefer: Sequence[
     if allowed is None:
         return CpuClaim(policy, None, "this platform cannot set CPU affinity")
     if isinstance(policy, int):
+        if policy not in allowed:
+            return CpuClaim(policy, None, f"CPU {policy} is not one this process may use ({_ranges(allowed)}): "
+                                          "not pinned")
         return CpuClaim(policy, policy, f"CPU {policy} (--cpu {policy})")
     if len(allowed) < 2:
         return CpuClaim(policy, None, "one CPU only: nothing to choose")
-    d = lock_dir if lock_dir is not None else Path(tempfile.gettempdir()) / f"quadlink-cpu-{os.getuid()}"
+    d = lock_dir if lock_dir is not None else default_lock_dir()
     try:
         d.mkdir(mode=0o700, exist_ok=True)
     except OSError as e:
@@ -139,12 +161,24 @@ def claim_cpu(policy: CpuPolicy, lock_dir: Path | None = None, prefer: Sequence[
             return CpuClaim(policy, None, f"cannot open a lock in {d}: {e.strerror or e}")
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return CpuClaim(policy, cpu, f"CPU {cpu}, the first free one of {_ranges(allowed)}"
+                                         f"{' (idlest first)' if prefer else ''}", fd)
         except OSError:
             os.close(fd)  # another run has this CPU
-            continue
-        return CpuClaim(policy, cpu, f"CPU {cpu}, the first free one of {_ranges(allowed)}"
-                                     f"{' (idlest first)' if prefer else ''}", fd)
+        except BaseException:  # e.g. Ctrl-C between the lock and the claim: no lock left behind
+            os.close(fd)
+            raise
     return CpuClaim(policy, None, f"every CPU ({_ranges(allowed)}) is claimed by another run: not pinned")
+
+
+def default_lock_dir() -> Path:
+    """Where the claims live: ``$QUADLINK_CPU_LOCK_DIR`` (tests give each session its own), else one
+    directory per user under /tmp (not ``$TMPDIR``: runs with different ones must still see each other)."""
+    env = os.environ.get("QUADLINK_CPU_LOCK_DIR")
+    if env:
+        return Path(env)
+    base = Path("/tmp") if Path("/tmp").is_dir() else Path(tempfile.gettempdir())
+    return base / f"quadlink-cpu-{os.getuid()}"
 
 
 def cpu_idle_ticks() -> dict[int, int]:

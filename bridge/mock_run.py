@@ -67,8 +67,8 @@ import yaml
 
 from .cpu_affinity import CpuClaim, CpuPolicy, claim_cpu, cpu_idle_ticks, idlest_first
 from .faults import LinkFaultConfig
-from .logging import (LOG_FILE, OFFBOARD_FILE, TRUTH_FILE, LogWriter, log_row_count, read_last_row, read_log,
-                      standard_columns)
+from .logging import (LOG_FILE, OFFBOARD_FILE, TRUTH_FILE, LogWriter, columns_path, log_row_count, read_last_row,
+                      read_log, standard_columns)
 from .px4_sitl import Px4LaunchError, die_with_parent
 from .runner import Progress, RunResult, _write_report, default_out_dir, summarize
 from .scenario import Scenario, scenario_to_dict
@@ -110,12 +110,13 @@ def _stop(p: subprocess.Popen, wait_s: float = 5.0, grace_s: float = 0.0) -> int
 
 PX4_STEP_US = 4000  # PX4 SITL's HIL step (250 Hz)
 LANDING_WAIT_S = 60.0  # wall-clock bound on the autopilot's failsafe landing after the companion has gone
+SIM_MARGIN_S = 120.0  # vehicle time the simulator runs past the scenario's duration at most
 
 
 def run_mock(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, *,
              progress: bool | None = None, write_report: bool = True, wall_timeout_s: float | None = None,
              control_rate_hz: float | None = None, interface: str = "actuators",
-             wait_companion_s: float = 10.0, figures: bool = True, cpu: CpuPolicy = "auto") -> RunResult:
+             wait_companion_s: float = 10.0, figures: bool = True, cpu: CpuPolicy = "off") -> RunResult:
     """Simulator + mock autopilot + companion, lockstep through the whole chain, as fast as possible.
 
     The HIL step is the controller period (``control_rate_hz``, default the
@@ -170,7 +171,7 @@ def run_px4(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, *
             progress: bool | None = None, write_report: bool = True, wall_timeout_s: float | None = None,
             control_rate_hz: float = 1e6 / PX4_STEP_US, interface: str = "rates", free_run: bool = False,
             launcher: str | os.PathLike[str] | None = None, version: str = "v1.13", instance: int | None = None,
-            mixer: str = "quad_x", speed: float = 0.0, figures: bool = True, cpu: CpuPolicy = "auto") -> RunResult:
+            mixer: str = "quad_x", speed: float = 0.0, figures: bool = True, cpu: CpuPolicy = "off") -> RunResult:
     """Simulator + companion against PX4 SITL: started here from ``launcher``, or already running.
 
     With a ``launcher`` (``bridge.px4_sitl``) PX4 runs in ``out/px4`` on
@@ -240,6 +241,11 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
     out.mkdir(parents=True, exist_ok=True)
     resolved = out / "scenario.yaml"
     resolved.write_text(yaml.safe_dump(scenario_to_dict(scenario), sort_keys=False))
+    for name in (TRUTH_FILE, OFFBOARD_FILE, LOG_FILE):
+        # a reused directory: a program that dies before it opens its log must not leave the last run's
+        # log to be joined, and the companion's log says when this chain flies
+        for stale in (out / name, columns_path(out / name)):
+            stale.unlink(missing_ok=True)
     # Generous bound: take-off preparation + flight + landing, at a pessimistic 0.3x real time.
     bound = wall_timeout_s if wall_timeout_s is not None else 60.0 + (scenario.duration_s + 30.0) / 0.3
     # A faulty link gets a proxy (``quadlink proxy``) on the port the connecting end knows; the listening
@@ -265,9 +271,8 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
     pin_wanted = isinstance(cpu, int) or (cpu != "off" and not not_pinned)
     chain_cpu = CpuClaim(cpu, None, "off (--cpu off)" if cpu == "off" else
                          not_pinned or "the run ended before the companion flew: not pinned")
-    pin_tried = False
+    next_claim_s = 0.0  # wall time (from wall0) of the next try to claim a CPU, once the chain flies
     idle0 = cpu_idle_ticks() if pin_wanted else {}
-    started = time.time() - 1.0  # file times (coarse on some file systems) against this run's start
 
     class _Stopped(Exception):
         pass
@@ -290,7 +295,17 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
                                    f"time {_fmt_s(died['vehicle_time_s'])}; see "
                                    f"{'px4.out' if name == 'px4' else name + '.stderr.txt'}")
 
+    def _off_cpu() -> None:
+        """The chain off its one CPU (before any of it is reaped: see the ``finally`` below)."""
+        for name, pid in _chain(procs, px4):
+            chain_cpu.unpin(name, pid)
+
     def _gone() -> list[tuple[str, int | None]]:
+        ended = [p for k, p in procs.items() if k != "offboard" and _exited(p)]
+        px4_ended = px4 is not None and px4.proc is not None and _exited(px4.proc)
+        if not ended and not px4_ended:
+            return []
+        _off_cpu()
         found = [(k, p.returncode) for k, p in procs.items() if k != "offboard" and p.poll() is not None]
         if px4 is not None and not px4.alive:
             found.append(("px4", px4.proc.returncode))
@@ -309,7 +324,10 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
             procs[f"proxy_{link}"] = _start(f"proxy_{link}", [
                 "proxy", str(resolved), "--link", link, "--listen", listen, "--forward", forward,
                 "--stats", str(out / f"proxy_{link}_stats.json")], out)
+        # the simulator stops by itself SIM_MARGIN_S of vehicle time past the flight (boot, landing and
+        # failsafes take at most ~35 s): a chain whose parent stalls cannot fill the disk
         procs["sim"] = _start("sim", ["sim", str(resolved), "--hil", sim_hil, *sim_args,
+                                      "--duration", f"{scenario.duration_s + SIM_MARGIN_S:g}",
                                       "--log", str(out / TRUTH_FILE), "--stats", str(out / "sim_stats.json")], out)
         if with_autopilot:
             procs["autopilot"] = _start("autopilot", ["autopilot", "--hil", hil, "--mavlink", mav, "--scenario",
@@ -327,7 +345,7 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
         for name, pid in _chain(procs, px4):  # where they start (``pin`` records where they move)
             chain_cpu.observe(name, pid)
         off = procs["offboard"]
-        while off.poll() is None:
+        while not _exited(off):
             if time.perf_counter() - wall0 > bound + 10:
                 status, error = "failed", f"the companion did not finish within {bound:.0f} s of wall time"
                 break
@@ -336,18 +354,23 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
                 break
             if bar.enabled:  # counting the log's rows costs; only for a bar someone sees
                 bar.update(log_row_count(out / OFFBOARD_FILE) / control_rate_hz)
-            if pin_wanted and not pin_tried and _companion_flies(out, started):
+            now_s = time.perf_counter() - wall0
+            if (pin_wanted and chain_cpu.pinned_after_s is None and now_s >= next_claim_s
+                    and _companion_flies(out)):
                 # the chain runs (the companion has logged steps): now onto one CPU, start-up done; the
-                # CPU left idlest meanwhile first (another job's core comes last)
-                pin_tried = True
+                # CPU left idlest meanwhile first (another job's core comes last). Every CPU claimed by
+                # other runs: tried again every 2 s, as they end.
+                next_claim_s = now_s + 2.0
                 seen = chain_cpu.programs
                 chain_cpu = claim_cpu(cpu, prefer=idlest_first(idle0))
                 chain_cpu.programs.update(seen)
                 if chain_cpu.cpu is not None:
-                    chain_cpu.pinned_after_s = time.perf_counter() - wall0
+                    chain_cpu.pinned_after_s = now_s
                 for name, pid in _chain(procs, px4):
                     chain_cpu.pin(name, pid)
             time.sleep(0.1)
+        _off_cpu()
+        off.poll()  # reaped only now, off the one CPU
         if status == "completed" and off.returncode not in (0, None):
             if off.returncode < 0:  # killed by a signal: it died, it did not give up
                 _early([("offboard", off.returncode)])
@@ -370,22 +393,16 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
     finally:
         for sig, h in old_handlers.items():
             signal.signal(sig, h)
-        # the companion first (it is done or stuck), then the autopilot; the simulator (--exit-on-disconnect)
-        # leaves when the autopilot does, writing its log and statistics: it gets a moment for that. PX4
-        # goes before the simulator: a lockstep PX4 whose simulator is gone ignores SIGTERM. The proxies go
-        # last, so that their statistics hold everything they carried.
-        for name in ("offboard", "autopilot"):
-            if name in procs:
-                codes[name] = _stop(procs[name])
-        if px4 is not None:
-            codes["px4"] = px4.stop()
-            px4.collect()
-        if "sim" in procs:
-            codes["sim"] = _stop(procs["sim"], grace_s=5.0 if with_autopilot else 0.0)
-        for name in [k for k in procs if k.startswith("proxy_")]:
-            codes[name] = _stop(procs[name])
-        chain_cpu.release()
-        bar.close()
+        try:
+            # Off the one CPU before anything is reaped or stopped: once the companion is gone the
+            # simulator and autopilot step flat out, and a pinned pair left running while the companion
+            # was reaped was seen (twice, on a loaded machine) to hold that CPU's kernel workers back for
+            # a minute or more, the reaping with them (docs/architecture.md).
+            _off_cpu()
+            _stop_chain(procs, px4, codes, with_autopilot)
+        finally:
+            chain_cpu.release()  # whatever the stops raise (a second Ctrl-C), the CPU is free again
+            bar.close()
     wall_s = time.perf_counter() - wall0
     # Each log is read once: the join, the summary and the report share these.
     truth, comp = _read_if_there(out / TRUTH_FILE), _read_if_there(out / OFFBOARD_FILE)
@@ -408,6 +425,25 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
     return RunResult(out, summary, summary["exit_code"], log)
 
 
+def _stop_chain(procs: dict[str, subprocess.Popen], px4: Any, codes: dict[str, int | None],
+                with_autopilot: bool) -> None:
+    """Stop every program of the chain, recording exit codes in ``codes``. The companion first (it is
+    done or stuck), then the autopilot; the simulator (--exit-on-disconnect) leaves when the autopilot
+    does, writing its log and statistics: it gets a moment for that. PX4 goes before the simulator: a
+    lockstep PX4 whose simulator is gone ignores SIGTERM. The proxies go last, so that their statistics
+    hold everything they carried."""
+    for name in ("offboard", "autopilot"):
+        if name in procs:
+            codes[name] = _stop(procs[name])
+    if px4 is not None:
+        codes["px4"] = px4.stop()
+        px4.collect()
+    if "sim" in procs:
+        codes["sim"] = _stop(procs["sim"], grace_s=5.0 if with_autopilot else 0.0)
+    for name in [k for k in procs if k.startswith("proxy_")]:
+        codes[name] = _stop(procs[name])
+
+
 def _chain(procs: dict[str, subprocess.Popen], px4: Any) -> list[tuple[str, int]]:
     """(name, pid) of every program of the chain started here, PX4 included."""
     out = [(name, p.pid) for name, p in procs.items()]
@@ -416,14 +452,26 @@ def _chain(procs: dict[str, subprocess.Popen], px4: Any) -> list[tuple[str, int]
     return out
 
 
-def _companion_flies(out: Path, since: float) -> bool:
-    """The companion has logged controller steps since ``since`` (``time.time()``; a reused run
-    directory holds an old log): every program of the chain is past its start-up."""
+def _exited(p: subprocess.Popen) -> bool:
+    """Whether ``p`` has exited, without reaping it (``waitid`` with WNOWAIT): the chain is taken off
+    its CPU before anything is reaped."""
+    if p.returncode is not None:
+        return True
     try:
-        st = os.stat(out / OFFBOARD_FILE)
+        return os.waitid(os.P_PID, p.pid, os.WEXITED | os.WNOHANG | os.WNOWAIT) is not None
+    except ChildProcessError:  # reaped elsewhere
+        return True
+    except (AttributeError, OSError):  # no waitid here: Popen.poll (which reaps)
+        return p.poll() is not None
+
+
+def _companion_flies(out: Path) -> bool:
+    """The companion has logged controller steps: every program of the chain is past its start-up
+    (``_run_chain`` removed any log a previous run left in ``out``)."""
+    try:
+        return os.stat(out / OFFBOARD_FILE).st_size > 0
     except OSError:
         return False
-    return st.st_size > 0 and st.st_mtime >= since
 
 
 def _read_if_there(path: Path) -> dict[str, np.ndarray]:
@@ -698,6 +746,8 @@ def _join_logs(scenario: Scenario, out: Path, control_rate_hz: float, *,
         js_all = np.searchsorted(t_truth, comp["time_usec"][flying] - offset, side="right") - 1
         keep = js_all >= 0
         ks, js = flying[keep], js_all[keep]
+        if len(ks) == 0:  # no step the companion flew has a truth row: an empty log, as before
+            return crashed
         block = np.full((len(ks), len(cols)), np.nan)
         block[:, 0] = comp["t_s"][ks]
         for c in std + motor_cols:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -86,23 +87,25 @@ def test_the_table_reports_a_px4_run_and_a_failed_one(bench: dict) -> None:
     assert rows["PX4 v1.15 lockstep chain (paper_px4)"][0] == "5.00x RT"
     failed = {a for a, _, _ in table_rows({**bench, "px4": {"status": "failed", "error": "no PX4"}})}
     assert not any("PX4" in a for a in failed)
-    unpinned = {**px4, "real_time_factor": 4.0, "simulator_cpu_per_step_us": 140.0}
-    rows = {a: (b, c) for a, b, c in table_rows({**bench, "px4": {**px4, "pinning_speedup": 1.25},
-                                                 "px4_unpinned": unpinned})}
-    assert rows["PX4 lockstep chain, unpinned (--cpu off)"] == ("4.00x RT", "on one CPU 1.25x as fast; simulator "
-                                                                "CPU 140 us a step unpinned")
+    pinned = {**px4, "real_time_factor": 6.25, "simulator_cpu_per_step_us": 100.0, "pinning_speedup": 1.25}
+    rows = {a: (b, c) for a, b, c in table_rows({**bench, "px4": px4, "px4_pinned": pinned})}
+    assert rows["PX4 lockstep chain on one CPU (--cpu auto)"] == ("6.25x RT", "1.25x the unpinned chain; simulator "
+                                                                  "CPU 100 us a step on one CPU")
 
 
-def test_the_mock_chain_is_measured_on_one_cpu_and_unpinned_side_by_side(bench: dict) -> None:
-    """bridge.cpu_affinity's gain is a ratio of one bench run: the chain pinned (the default) and not."""
+def test_the_mock_chain_runs_unpinned_by_default_and_the_full_bench_adds_one_cpu_beside_it(bench: dict) -> None:
+    """bridge.cpu_affinity's gain is a ratio of one bench run (the full bench): the chain where the
+    scheduler puts it (the default) and on one CPU. The quick bench runs the default only."""
     from bridge.bench import table_rows
 
-    mk, mu = bench["mock"], bench["mock_unpinned"]
-    assert mu["status"] == "completed" and mu["cpu"]["policy"] == "off" and mu["cpu"]["pinned_to"] is None
-    assert mk["cpu"]["policy"] == "auto" and set(mk["cpu"]["programs"]) == {"sim", "autopilot", "offboard"}
-    assert mk["pinning_speedup"] == pytest.approx(mk["real_time_factor"] / mu["real_time_factor"])
-    rows = {a: (b, c) for a, b, c in table_rows(bench)}
-    assert rows["--mode mock chain, unpinned (--cpu off)"][0] == f"{mu['real_time_factor']:.2f}x RT"
+    mk = bench["mock"]
+    assert mk["cpu"]["policy"] == "off" and mk["cpu"]["pinned_to"] is None and "mock_pinned" not in bench
+    assert set(mk["cpu"]["programs"]) == {"sim", "autopilot", "offboard"}
+    pinned = {**mk, "real_time_factor": 2 * mk["real_time_factor"], "pinning_speedup": 2.0,
+              "real_time_factors": [2 * mk["real_time_factor"]]}
+    rows = {a: (b, c) for a, b, c in table_rows({**bench, "mock_pinned": pinned})}
+    value, ratio = rows["--mode mock chain on one CPU (--cpu auto)"]
+    assert value == f"{2 * mk['real_time_factor']:.2f}x RT" and ratio.startswith("2.00x the unpinned chain")
 
 
 def test_a_json_path_that_cannot_be_written_is_refused_before_measuring(tmp_path) -> None:

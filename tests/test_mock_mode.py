@@ -47,12 +47,13 @@ _alive_with = alive_with
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """Two mock runs (concurrently) and one in-process run of the same scenario."""
+    """Two mock runs (concurrently, one of them on one CPU) and one in-process run of the same scenario."""
     base = tmp_path_factory.mktemp("mock_mode")
     scenario = load_scenario(str(SCENARIO))
     with ThreadPoolExecutor(2) as pool:
-        futures = [pool.submit(run_mock, scenario, base / f"mock{k}", progress=False, write_report=False)
-                   for k in (1, 2)]
+        # the first on one CPU once it flies (--cpu auto), the second where the scheduler puts it
+        futures = [pool.submit(run_mock, scenario, base / f"mock{k}", progress=False, write_report=False, cpu=cpu)
+                   for k, cpu in ((1, "auto"), (2, "off"))]
         inproc = run_inprocess(scenario, base / "inprocess", progress=False, write_report=False)
         mocks = [f.result() for f in futures]
     return {"scenario": scenario, "mock": mocks[0], "mock2": mocks[1], "inprocess": inproc, "base": base}
@@ -229,21 +230,29 @@ def test_a_signal_to_quadlink_run_stops_every_child_and_leaves_a_summary(tmp_pat
     assert _alive_with(str(out)) == []
 
 
-def test_concurrent_mock_runs_each_run_on_a_cpu_of_their_own(runs):
-    """A lockstep chain runs on one CPU once it flies (bridge.cpu_affinity); two at once take different
-    CPUs, read back from the OS for every program."""
-    claims = [runs[k].summary["cpu"] for k in ("mock", "mock2")]
-    for c in claims:
-        assert c["policy"] == "auto" and set(c["programs"]) == {"sim", "autopilot", "offboard"}
-        if c["pinned_to"] is not None:  # moved once the companion flew, every thread of every program
-            assert c["pinned_after_s"] is not None and c["pinned_after_s"] > 0, c
-            assert all(cpus == [c["pinned_to"]] for cpus in c["programs"].values()), c
-        else:  # another quadlink run on this machine held every CPU, or there is one CPU
-            assert "claimed by another run" in c["reason"] or "one CPU only" in c["reason"], c
-    pinned = [c["pinned_to"] for c in claims if c["pinned_to"] is not None]
-    assert len(set(pinned)) == len(pinned)
-    if len(os.sched_getaffinity(0)) >= 2:
-        assert pinned
+def test_a_chain_with_cpu_auto_moves_onto_one_cpu_once_it_flies_and_one_with_off_stays_put(runs):
+    """bridge.cpu_affinity, read back from the OS for every program (the byte-identical test above
+    compares these two runs: where the chain runs changes nothing in its flight)."""
+    auto, off = runs["mock"].summary["cpu"], runs["mock2"].summary["cpu"]
+    assert set(auto["programs"]) == set(off["programs"]) == {"sim", "autopilot", "offboard"}
+    if len(os.sched_getaffinity(0)) >= 2:  # the tests' own lock directory (conftest.py): a free CPU
+        assert auto["pinned_to"] is not None and auto["pinned_after_s"] > 0, auto
+        assert all(cpus == [auto["pinned_to"]] for cpus in auto["programs"].values()), auto
+    assert off["pinned_to"] is None and off["reason"] == "off (--cpu off)"
+    assert all(cpus == sorted(os.sched_getaffinity(0)) for cpus in off["programs"].values()), off
+
+
+def test_the_chain_stops_soon_after_the_companion(runs):
+    """The autopilot and simulator step flat out once the companion has gone: the run stops them at
+    once; the simulator bounds itself (``SIM_MARGIN_S`` past the flight) should that stop stall (seen
+    with pinned chains on a loaded machine: docs/architecture.md)."""
+    from bridge.mock_run import SIM_MARGIN_S
+
+    duration = runs["scenario"].duration_s
+    unpinned = runs["mock2"].summary["mavlink"]["programs"]["sim"]["sim_time_s"]
+    assert unpinned <= duration + 15.0, unpinned
+    pinned = runs["mock"].summary["mavlink"]["programs"]["sim"]["sim_time_s"]
+    assert pinned <= duration + SIM_MARGIN_S + 0.01, pinned
 
 
 def test_the_joined_log_is_the_truth_at_each_companion_step(runs):
@@ -257,6 +266,8 @@ def test_the_joined_log_is_the_truth_at_each_companion_step(runs):
     assert (js >= 0).all() and len(log["t_s"]) == len(flying)
     omega_max = sc.vehicle.motor.omega_max_rad_s
     vel = ("vx_m_s", "vy_m_s", "vz_m_s", "p_rad_s", "q_rad_s", "r_rad_s")
+    # row 0 carries the wind of the HIL step after its own (the first step's, as in process)
+    assert log["wind_Fx_N"][0] == truth["wind_Fx_N"][js[0] + 1] and log["x_m"][0] == truth["x_m"][js[0]]
     for pos in sorted({1, 2, len(flying) // 3, len(flying) // 2, len(flying) - 2}):
         k, j, j2 = flying[pos], js[pos], js[pos + 1]
         assert log["t_s"][pos] == comp["t_s"][k]
@@ -268,3 +279,11 @@ def test_the_joined_log_is_the_truth_at_each_companion_step(runs):
         acc = (truth[vel[2]][j2] - truth[vel[2]][j]) / ((truth["time_usec"][j2] - truth["time_usec"][j]) * 1e-6)
         assert log["delta_z"][pos] == acc - comp["model_acc_z"][k]
     assert np.isnan(log["delta_z"][-1])  # the last step has no next one
+
+
+def test_the_autopilot_ends_the_hil_link_in_order_not_with_a_reset(runs):
+    """At the end of a run the autopilot leaves with the simulator's last sensors unread; it reads them
+    before closing, so TCP ends the link with a FIN and the simulator reports a clean close."""
+    said = (runs["mock"].out_dir / "sim.stderr.txt").read_text()
+    assert "autopilot disconnected: peer closed the connection" in said, said[-500:]
+    assert "reset" not in said.lower(), said[-500:]

@@ -118,6 +118,19 @@ def _to_sel(mask: int) -> int:
     return (selectors.EVENT_READ if mask & POLLIN else 0) | (selectors.EVENT_WRITE if mask & POLLOUT else 0)
 
 
+def _drain(sock: socket.socket, max_reads: int = 64) -> None:
+    """Read and drop what is waiting: a TCP socket closed with unread bytes sends a reset instead of
+    an orderly end, and the simulator would report "connection reset by peer" for a clean stop (in
+    lockstep its last step's sensors are always unread)."""
+    try:
+        sock.setblocking(False)
+        for _ in range(max_reads):
+            if not sock.recv(65536):
+                break
+    except OSError:  # nothing more (EAGAIN), or the link is already broken
+        pass
+
+
 class HilClient:
     """The HIL link as PX4 makes it: TCP client with retries (or UDP to the simulator)."""
 
@@ -137,6 +150,7 @@ class HilClient:
     def close(self) -> None:
         if self.sock is not None:
             self.poller.unregister(self.fd)
+            _drain(self.sock)
             self.sock.close()
         self.sock = None
         self.fd = -1
