@@ -6,9 +6,9 @@ datagram or segment. Spread over the cores by the scheduler, every hand-over
 wakes an idle core; on a virtual machine that wake-up goes through the
 hypervisor and costs more than the work it hands over. On one core the woken
 program runs as soon as the waker blocks, and the caches hold only the chain.
-So a lockstep, unpaced run moves its programs to one CPU once they run
-(``--cpu auto``, the default), measured in docs/architecture.md ("One CPU
-for the chain").
+So ``--cpu auto`` (opt-in) moves a lockstep, unpaced run's programs to one
+CPU once they run (a PX4 that quadlink starts: from its start), measured in
+docs/architecture.md ("One CPU for the chain").
 
 Concurrent runs (a campaign, a test session) must not pile onto one core:
 ``auto`` claims a CPU with a lock file (``flock`` in ``default_lock_dir()``,
@@ -29,6 +29,7 @@ import tempfile
 from dataclasses import dataclass, field
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Callable
 
 __all__ = ["CpuPolicy", "CpuClaim", "parse_cpu_policy", "claim_cpu", "default_lock_dir", "cpu_idle_ticks",
            "idlest_first"]
@@ -68,52 +69,54 @@ class CpuClaim:
     pinned_after_s: float | None = None  # wall time from the chain's start to its pin (None: not pinned)
 
     def observe(self, name: str, pid: int) -> None:
-        """Record the CPUs the OS lets program ``pid`` run on: the union over its threads and its child
-        processes' threads (read back, not assumed). A program that has exited is left out."""
-        cpus: set[int] = set()
-        for tid in _tasks(pid):
-            try:
-                cpus |= os.sched_getaffinity(tid)
-            except OSError:
-                pass
-        if cpus:
-            self.programs[name] = sorted(cpus)
+        """Record the CPUs the OS lets program ``pid`` (its main thread) run on, read back. A program
+        that has exited is left out. No /proc: see ``pin``."""
+        try:
+            self.programs[name] = sorted(os.sched_getaffinity(pid))
+        except OSError:
+            pass
 
     def unpin(self, name: str, pid: int) -> None:
-        """Give program ``pid``'s threads back every CPU this process may use (the end of the chain:
-        what is left of it, and its reaping, runs wherever the scheduler likes)."""
+        """Give program ``pid`` back every CPU this process may use."""
         allowed = _allowed_cpus()
-        if self.cpu is None or not allowed:
-            return
-        for tid in _tasks(pid):
+        if self.cpu is not None and allowed:
             try:
-                os.sched_setaffinity(tid, allowed)
+                os.sched_setaffinity(pid, allowed)
             except (OSError, ValueError):
                 pass
 
     def pin(self, name: str, pid: int) -> None:
-        """Move every thread of the running program ``pid`` (and of the processes it started) to the
-        claimed CPU; threads it starts afterwards inherit it. Then ``observe`` it. Nothing moves when
-        no CPU was claimed. Done once the chain runs, not at its start: the programs' start-up
-        (imports, compiled-code caches, PX4's boot) uses every core meanwhile."""
+        """Move the running program ``pid``'s main thread to the claimed CPU (threads it starts later
+        inherit it; quadlink's programs step on their main thread alone, their BLAS workers idle), then
+        ``observe`` it. Nothing moves when no CPU was claimed. Done once the chain runs, not at its
+        start: the programs' start-up (imports, compiled-code caches) uses every core meanwhile.
+
+        Never through /proc: a process whose /proc entries were looked up (``/proc/PID/task``,
+        ``.../children``), pinned to a CPU that a lockstep pair keeps busy, could not be reaped until
+        the pair stopped (reproduced: docs/architecture.md, "One CPU for the chain")."""
         if self.cpu is not None:
-            want = {self.cpu}
-            for _ in range(3):  # a thread started while we walk is caught by the next pass
-                moved = False
-                for tid in _tasks(pid):
-                    try:
-                        if os.sched_getaffinity(tid) != want:
-                            os.sched_setaffinity(tid, want)
-                            moved = True
-                    except (OSError, ValueError):  # gone meanwhile, or not ours to move (read back below)
-                        pass
-                if not moved:
-                    break
+            try:
+                os.sched_setaffinity(pid, {self.cpu})
+            except (OSError, ValueError):  # gone meanwhile, or not ours to move (read back below)
+                pass
         self.observe(name, pid)
         seen = self.programs.get(name)
         if self.cpu is not None and seen is not None and seen != [self.cpu]:
             self.failed.append(name)
             self.reason += f"; {name} could not be moved (it may use CPUs {seen})"
+
+    def preexec(self, then: Callable[[], None] | None = None) -> Callable[[], None]:
+        """A ``preexec_fn`` that runs ``then`` (e.g. ``die_with_parent``) and starts the child on the
+        claimed CPU: every thread it starts inherits it (PX4's dozens, without a walk through /proc)."""
+        cpu = self.cpu
+
+        def run() -> None:
+            if then is not None:
+                then()
+            if cpu is not None:
+                os.sched_setaffinity(0, {cpu})
+
+        return run
 
     def release(self) -> None:
         if self._fd is not None:
@@ -201,27 +204,6 @@ def idlest_first(since: dict[int, int], now: dict[int, int] | None = None) -> li
     number): a CPU kept busy by other work meanwhile comes last."""
     now = cpu_idle_ticks() if now is None else now
     return sorted((c for c in now if c in since), key=lambda c: (-(now[c] - since[c]), c))
-
-
-def _tasks(pid: int) -> list[int]:
-    """The thread ids of process ``pid`` and of its descendants (Linux /proc); [] for a process that
-    is gone."""
-    out: list[int] = []
-    todo = [pid]
-    while todo:
-        p = todo.pop()
-        try:
-            tids = [int(t) for t in os.listdir(f"/proc/{p}/task")]
-        except OSError:
-            continue
-        out += tids
-        for t in tids:
-            try:
-                with open(f"/proc/{p}/task/{t}/children", encoding="ascii") as f:
-                    todo += [int(c) for c in f.read().split()]
-            except OSError:
-                pass
-    return out
 
 
 def _allowed_cpus() -> set[int] | None:

@@ -341,7 +341,10 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
                                                 str(out / "offboard_stats.json"), "--timeout", f"{bound:g}", *(offboard_args or [])],
                                   out)
         if px4 is not None:
-            px4.start()
+            if pin_wanted and px4.lockstep:
+                # PX4 starts on the chain's CPU (its threads inherit it); the rest join it once flying
+                chain_cpu = claim_cpu(cpu, prefer=idlest_first(idle0))
+            px4.start(chain_cpu.preexec(die_with_parent))
         for name, pid in _chain(procs, px4):  # where they start (``pin`` records where they move)
             chain_cpu.observe(name, pid)
         off = procs["offboard"]
@@ -361,23 +364,25 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
                 # CPU left idlest meanwhile first (another job's core comes last). Every CPU claimed by
                 # other runs: tried again every 2 s, as they end.
                 next_claim_s = now_s + 2.0
-                seen = chain_cpu.programs
-                chain_cpu = claim_cpu(cpu, prefer=idlest_first(idle0))
-                chain_cpu.programs.update(seen)
+                if chain_cpu.cpu is None:
+                    seen = chain_cpu.programs
+                    chain_cpu = claim_cpu(cpu, prefer=idlest_first(idle0))
+                    chain_cpu.programs.update(seen)
                 if chain_cpu.cpu is not None:
                     chain_cpu.pinned_after_s = now_s
-                for name, pid in _chain(procs, px4):
-                    chain_cpu.pin(name, pid)
+                for name, p in procs.items():
+                    chain_cpu.pin(name, p.pid)
+                if px4 is not None and px4.proc is not None:
+                    chain_cpu.observe("px4", px4.proc.pid)
             time.sleep(0.1)
-        _off_cpu()
-        off.poll()  # reaped only now, off the one CPU
-        if status == "completed" and off.returncode not in (0, None):
-            if off.returncode < 0:  # killed by a signal: it died, it did not give up
-                _early([("offboard", off.returncode)])
+        off_code = _exit_code(off)  # read, not reaped: the companion is reaped after the chain stops
+        if status == "completed" and off_code not in (0, None):
+            if off_code < 0:  # killed by a signal: it died, it did not give up
+                _early([("offboard", off_code)])
             else:
-                status, error = ("failed", f"quadlink offboard exited with code {off.returncode}"
+                status, error = ("failed", f"quadlink offboard exited with code {off_code}"
                                  f"{_companion_says(out)}; see offboard.stderr.txt")
-        if (off.poll() is not None and off.returncode != 0 and status != "interrupted" and landing_wait_s > 0
+        if (off_code is not None and off_code != 0 and status != "interrupted" and landing_wait_s > 0
                 and _others_alive()):
             # The companion is gone (it gave up, or died) while the vehicle may still be in the air: the
             # autopilot's failsafe has it (COM_OF_LOSS_T, then COM_OBL_ACT), as on a real vehicle. The run
@@ -394,10 +399,9 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
         for sig, h in old_handlers.items():
             signal.signal(sig, h)
         try:
-            # Off the one CPU before anything is reaped or stopped: once the companion is gone the
-            # simulator and autopilot step flat out, and a pinned pair left running while the companion
-            # was reaped was seen (twice, on a loaded machine) to hold that CPU's kernel workers back for
-            # a minute or more, the reaping with them (docs/architecture.md).
+            # Off the one CPU, and the companion reaped only once the rest of the chain has stopped: a
+            # process pinned to a CPU that a lockstep pair keeps busy could not be reaped until the
+            # pair stopped (reproduced: docs/architecture.md, "One CPU for the chain").
             _off_cpu()
             _stop_chain(procs, px4, codes, with_autopilot)
         finally:
@@ -432,8 +436,9 @@ def _stop_chain(procs: dict[str, subprocess.Popen], px4: Any, codes: dict[str, i
     does, writing its log and statistics: it gets a moment for that. PX4 goes before the simulator: a
     lockstep PX4 whose simulator is gone ignores SIGTERM. The proxies go last, so that their statistics
     hold everything they carried."""
+    exited = "offboard" in procs and _exited(procs["offboard"])  # reaped last (``_run_chain``'s finally)
     for name in ("offboard", "autopilot"):
-        if name in procs:
+        if name in procs and not (name == "offboard" and exited):
             codes[name] = _stop(procs[name])
     if px4 is not None:
         codes["px4"] = px4.stop()
@@ -442,6 +447,8 @@ def _stop_chain(procs: dict[str, subprocess.Popen], px4: Any, codes: dict[str, i
         codes["sim"] = _stop(procs["sim"], grace_s=5.0 if with_autopilot else 0.0)
     for name in [k for k in procs if k.startswith("proxy_")]:
         codes[name] = _stop(procs[name])
+    if exited:
+        codes["offboard"] = _stop(procs["offboard"])
 
 
 def _chain(procs: dict[str, subprocess.Popen], px4: Any) -> list[tuple[str, int]]:
@@ -463,6 +470,22 @@ def _exited(p: subprocess.Popen) -> bool:
         return True
     except (AttributeError, OSError):  # no waitid here: Popen.poll (which reaps)
         return p.poll() is not None
+
+
+def _exit_code(p: subprocess.Popen) -> int | None:
+    """``p``'s exit code as ``Popen.returncode`` gives it (negative: the signal), read without reaping
+    it (``waitid`` with WNOWAIT); None while it runs."""
+    if p.returncode is not None:
+        return p.returncode
+    try:
+        info = os.waitid(os.P_PID, p.pid, os.WEXITED | os.WNOHANG | os.WNOWAIT)
+    except ChildProcessError:
+        return p.poll()
+    except (AttributeError, OSError):
+        return p.poll()
+    if info is None:
+        return None
+    return info.si_status if info.si_code == os.CLD_EXITED else -info.si_status
 
 
 def _companion_flies(out: Path) -> bool:

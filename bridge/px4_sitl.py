@@ -22,7 +22,7 @@ import subprocess
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Callable, Literal
 
 ENV_LAUNCHER = "QUADLINK_PX4_SITL"
 AIRFRAMES = Path(__file__).resolve().parent / "px4" / "airframes"
@@ -139,7 +139,8 @@ class Px4Process:
             cmd.append("--nolockstep")
         return cmd + ["--airframe", str(self.airframe), str(self.workdir)]
 
-    def start(self) -> None:
+    def start(self, preexec: Callable[[], None] = die_with_parent) -> None:
+        """Start PX4; ``preexec`` runs in the child before the launcher (default: die with the parent)."""
         if not self.launcher.is_file() or not os.access(self.launcher, os.X_OK):
             raise Px4LaunchError(f"PX4 launcher {self.launcher} is not an executable file "
                                  f"(--px4-sitl or ${ENV_LAUNCHER})")
@@ -151,7 +152,7 @@ class Px4Process:
             # its own session: a Ctrl-C on the terminal reaches quadlink, which stops PX4 by PID
             self.proc = subprocess.Popen(self.command(), stdout=out, stderr=subprocess.STDOUT,
                                          stdin=subprocess.DEVNULL, env=env, start_new_session=True,
-                                         preexec_fn=die_with_parent)
+                                         preexec_fn=preexec)
         time.sleep(0.3)
         if self.proc.poll() is not None:
             raise Px4LaunchError(f"PX4 exited at once (code {self.proc.returncode}); see {self.console}")

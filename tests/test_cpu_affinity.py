@@ -84,37 +84,27 @@ def test_a_claim_held_by_another_process_is_respected_and_freed_when_that_proces
 
 
 CHILD = textwrap.dedent("""
-    import os, subprocess, sys, threading, time
-    def cpus():  # the union over this process's threads
-        out = set()
-        for t in os.listdir("/proc/self/task"):
-            out |= os.sched_getaffinity(int(t))
-        return sorted(out)
-    for _ in range(3):
-        threading.Thread(target=time.sleep, args=(30,), daemon=True).start()
-    grandchild = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
-    print(grandchild.pid, flush=True)
+    import os, sys, threading, time
     sys.stdin.readline()  # pinned meanwhile
-    threading.Thread(target=time.sleep, args=(30,), daemon=True).start()
-    print(cpus(), flush=True)
-    grandchild.kill()
+    out = []
+    t = threading.Thread(target=lambda: out.append(sorted(os.sched_getaffinity(0))))
+    t.start(); t.join()
+    print(sorted(os.sched_getaffinity(0)), out[0], flush=True)
 """)
 
 
-def test_pin_moves_every_thread_and_child_of_a_running_program_and_later_threads_inherit_it(tmp_path):
+def test_pin_moves_a_running_program_and_the_threads_it_starts_afterwards_inherit_it(tmp_path):
     cpu = ALLOWED[-1]
     claim = claim_cpu(cpu, tmp_path)
     p = subprocess.Popen([sys.executable, "-c", CHILD], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
-        grandchild = int(p.stdout.readline())
         claim.observe("before", p.pid)
         assert claim.programs["before"] == ALLOWED  # started where the scheduler likes
         claim.pin("program", p.pid)
-        assert claim.programs["program"] == [cpu]  # all 5 threads and the grandchild, read back
-        assert sorted(os.sched_getaffinity(grandchild)) == [cpu]
+        assert claim.programs["program"] == [cpu] and claim.failed == []  # read back
         p.stdin.write("\n")
         p.stdin.flush()
-        assert p.stdout.readline().strip() == str([cpu])  # a thread started after the pin: the same CPU
+        assert p.stdout.readline().strip() == f"{[cpu]} {[cpu]}"  # its main thread, and a thread started later
     finally:
         p.kill()
         p.wait(10)
@@ -122,6 +112,15 @@ def test_pin_moves_every_thread_and_child_of_a_running_program_and_later_threads
         p.stdout.close()
     claim.observe("gone", p.pid)  # a program that has exited is left out, not an error
     assert "gone" not in claim.programs
+
+
+def test_preexec_starts_a_program_on_the_claimed_cpu_after_its_own_set_up(tmp_path):
+    claim = claim_cpu(ALLOWED[-1], tmp_path)
+    # ``then`` (here: a process group of its own) runs too
+    out = subprocess.run([sys.executable, "-c",
+                          "import os; print(sorted(os.sched_getaffinity(0)), os.getpgrp() == os.getpid())"],
+                         capture_output=True, text=True, timeout=30, preexec_fn=claim.preexec(lambda: os.setpgid(0, 0)))
+    assert out.stdout.strip() == f"[{ALLOWED[-1]}] True"
 
 
 def test_an_unclaimed_pin_moves_nothing_and_still_records_where_the_program_runs(tmp_path):
