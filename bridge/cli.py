@@ -177,8 +177,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         from .cpu_affinity import parse_cpu_policy
         from .runner import run_inprocess
 
-        try:  # only the MAVLink modes start programs to place
-            cpu = parse_cpu_policy(args.cpu) if args.mode != "inprocess" else "off"
+        try:  # checked in every mode (a wrong value is wrong input), used by the MAVLink modes
+            cpu = parse_cpu_policy(args.cpu)
         except ValueError as e:
             print(f"quadlink: --cpu: {e}", file=sys.stderr)
             return EXIT_BAD_INPUT

@@ -57,3 +57,12 @@ def test_run_exit_code_follows_the_expectations(tmp_path):
     assert fail.returncode == 1
     s = json.loads((tmp_path / "fail" / "summary.json").read_text())
     assert s["pass"] is False and s["expect"][0]["pass"] is False
+
+
+def test_a_cpu_that_is_no_cpu_is_exit_code_2_before_anything_runs(tmp_path):
+    for mode, value, says in (("mock", "fast", "expected auto, off or a CPU number, found 'fast'"),
+                              ("inprocess", "4096", "CPU 4096 is not one this process may use")):
+        out = tmp_path / mode
+        r = quadlink("run", "scenarios/ci_smoke.yaml", "--mode", mode, "--cpu", value, "--out", str(out))
+        assert r.returncode == 2 and "--cpu" in r.stderr and says in r.stderr and "Traceback" not in r.stderr
+        assert not out.exists()  # nothing ran
