@@ -184,17 +184,36 @@ def test_telemetry_is_requested_at_the_control_rate():
 
 
 def test_an_unanswered_command_is_retried_three_times_then_given_up():
+    """A command is sent four times (0.5 s apart); a required stream's request unanswered so, on the
+    ground, starts over ``attempts`` (3) more times before the companion gives up: a bursty link can
+    lose four tries in a row (30 % burst loss did, once in a CI run)."""
     f = FakePx4()
     f.heartbeat()
-    for k in range(3):
+    for _ in range(40):  # 20 s at most
         f.tick(500_000)
         f.heartbeat()
+        if f.comp.phase != "configure":
+            break
     retries = f.commands()
-    assert [c.confirmation for c in retries] == [0, 1, 2, 3]
+    assert sorted(c.confirmation for c in retries) == sorted([0, 1, 2, 3] * 4)  # four rounds of four tries
     assert all(c.param1 == m.MAVLINK_MSG_ID_ODOMETRY for c in retries)
-    f.tick(500_000)
-    assert f.comp.phase == "aborted" and "refused message 331" in f.comp.result
-    assert f.comp.statistics.command_retries == 3
+    assert f.comp.phase == "aborted" and "never answered the interval request for message 331" in f.comp.result
+    assert f.comp.statistics.command_retries == 12
+    assert sum("unanswered; asking again" in t for _, t in f.comp.reports) == 3
+
+
+def test_a_stream_request_answered_on_its_second_round_goes_on():
+    f = FakePx4()
+    f.heartbeat()
+    while not any("asking again" in t for _, t in f.comp.reports):  # the first round: every try lost
+        f.tick(100_000)
+    f.tick(100_000)
+    assert f.comp.phase == "configure"
+    f.ack_all()  # the second round's ODOMETRY request accepted
+    for _ in range(4):
+        f.tick(100_000)
+        f.ack_all()
+    assert f.comp.phase == "wait_ready"
 
 
 def test_an_optional_stream_refused_is_reported_and_the_sequence_goes_on():

@@ -674,6 +674,7 @@ class OffboardCompanion:
         self._last_setpoint: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
         self._last_cmd: ActuatorCommand | None = None
         self._arm_tries = 0
+        self._config_unanswered = 0  # interval requests of the configuration that went unanswered
         self._mode_tries = 0
         self._land_started = False
         self._land_accepted = False
@@ -1019,6 +1020,7 @@ class OffboardCompanion:
         if cfg.home is not None:
             wanted.append((m.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, 0.0, False))  # asked once (REQUEST_MESSAGE)
         self._config_left = [w for w in wanted]
+        self._config_unanswered = 0
         self._next_interval(now_us)
 
     def _next_interval(self, now_us: int) -> None:
@@ -1029,10 +1031,19 @@ class OffboardCompanion:
         msg_id, iv, required = self._config_left[0]
 
         def done(result: int | None, msg_id: int = msg_id, required: bool = required) -> None:
+            if result is None and required and self._config_unanswered < self.config.attempts:
+                # unanswered (every try or its ACK lost: a bursty link), not refused: still on the
+                # ground, so the request starts over, ``attempts`` times, before the companion gives up
+                self._config_unanswered += 1
+                self._report(now_us, f"message {msg_id}: interval request unanswered; asking again")
+                if self.phase == "configure":
+                    self._next_interval(now_us)
+                return
             if result != m.MAV_RESULT_ACCEPTED:
                 if required:
-                    self._abort(now_us, f"autopilot refused message {msg_id} (result {result})",
-                                disarm=False)
+                    self._abort(now_us, f"autopilot refused message {msg_id} (result {result})" if result is not None
+                                else f"autopilot never answered the interval request for message {msg_id} "
+                                     f"({1 + self._config_unanswered} rounds)", disarm=False)
                     return
                 self._report(now_us, f"message {msg_id} not available (result {result}); continuing without")
             if self._config_left and self._config_left[0][0] == msg_id:
