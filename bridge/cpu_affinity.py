@@ -12,11 +12,12 @@ docs/architecture.md ("One CPU for the chain").
 
 Concurrent runs (a campaign, a test session) must not pile onto one core:
 ``auto`` claims a CPU with a lock file (``flock`` in ``default_lock_dir()``,
-released at the run's end and, whatever happens, when its process exits), the first free one among the CPUs
-this process may use, the idlest since the run started first (so a core kept
-busy by other work is avoided); when every CPU is claimed the run is not
-pinned and the scheduler places it. ``off`` never pins; a number pins to that CPU without a
-claim (the user's choice, e.g. a core kept free with ``isolcpus``).
+released at the run's end and, whatever happens, when its process exits), the
+first free one among the CPUs this process may use, the idlest since the run
+started first (so a core kept busy by other work is avoided); when every CPU
+is claimed the run is not pinned and the scheduler places it. ``off`` never
+pins; a number pins to that CPU without a claim (the user's choice, e.g. a
+core kept free with ``isolcpus``).
 
 Only the OS facts live here; which runs pin is ``bridge.mock_run``'s call.
 """
@@ -26,8 +27,8 @@ from __future__ import annotations
 import fcntl
 import os
 import tempfile
-from dataclasses import dataclass, field
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -127,12 +128,6 @@ class CpuClaim:
         return {"policy": self.policy, "pinned_to": self.cpu, "reason": self.reason,
                 "pinned_after_s": self.pinned_after_s, "programs": dict(self.programs),
                 "not_moved": list(self.failed)}
-
-    def __enter__(self) -> "CpuClaim":
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        self.release()
 
 
 def claim_cpu(policy: CpuPolicy, lock_dir: Path | None = None, prefer: Sequence[int] = ()) -> CpuClaim:

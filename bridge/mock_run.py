@@ -460,16 +460,9 @@ def _chain(procs: dict[str, subprocess.Popen], px4: Any) -> list[tuple[str, int]
 
 
 def _exited(p: subprocess.Popen) -> bool:
-    """Whether ``p`` has exited, without reaping it (``waitid`` with WNOWAIT): the chain is taken off
-    its CPU before anything is reaped."""
-    if p.returncode is not None:
-        return True
-    try:
-        return os.waitid(os.P_PID, p.pid, os.WEXITED | os.WNOHANG | os.WNOWAIT) is not None
-    except ChildProcessError:  # reaped elsewhere
-        return True
-    except (AttributeError, OSError):  # no waitid here: Popen.poll (which reaps)
-        return p.poll() is not None
+    """Whether ``p`` has exited, without reaping it (``_exit_code``): the companion is reaped only once
+    the rest of the chain has stopped."""
+    return _exit_code(p) is not None
 
 
 def _exit_code(p: subprocess.Popen) -> int | None:
@@ -479,9 +472,7 @@ def _exit_code(p: subprocess.Popen) -> int | None:
         return p.returncode
     try:
         info = os.waitid(os.P_PID, p.pid, os.WEXITED | os.WNOHANG | os.WNOWAIT)
-    except ChildProcessError:
-        return p.poll()
-    except (AttributeError, OSError):
+    except (AttributeError, OSError):  # reaped elsewhere (ECHILD), or no waitid here: Popen.poll
         return p.poll()
     if info is None:
         return None
