@@ -47,16 +47,19 @@ _alive_with = alive_with
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """Two mock runs (concurrently, one of them on one CPU) and one in-process run of the same scenario."""
+    """Two mock runs (concurrently), one in-process run of the same scenario, then one mock run on one CPU."""
     base = tmp_path_factory.mktemp("mock_mode")
     scenario = load_scenario(str(SCENARIO))
     with ThreadPoolExecutor(2) as pool:
-        # the first on one CPU once it flies (--cpu auto), the second where the scheduler puts it
-        futures = [pool.submit(run_mock, scenario, base / f"mock{k}", progress=False, write_report=False, cpu=cpu)
-                   for k, cpu in ((1, "auto"), (2, "off"))]
+        futures = [pool.submit(run_mock, scenario, base / f"mock{k}", progress=False, write_report=False)
+                   for k in (1, 2)]
         inproc = run_inprocess(scenario, base / "inprocess", progress=False, write_report=False)
         mocks = [f.result() for f in futures]
-    return {"scenario": scenario, "mock": mocks[0], "mock2": mocks[1], "inprocess": inproc, "base": base}
+    # --cpu auto alone, as it is meant to run: a pinned chain beside another run's reaping is the
+    # kernel stall of docs/architecture.md ("One CPU for the chain")
+    pinned = run_mock(scenario, base / "pinned", progress=False, write_report=False, cpu="auto")
+    return {"scenario": scenario, "mock": mocks[0], "mock2": mocks[1], "pinned": pinned, "inprocess": inproc,
+            "base": base}
 
 
 def _errors(log: dict) -> np.ndarray:
@@ -231,15 +234,16 @@ def test_a_signal_to_quadlink_run_stops_every_child_and_leaves_a_summary(tmp_pat
 
 
 def test_a_chain_with_cpu_auto_moves_onto_one_cpu_once_it_flies_and_one_with_off_stays_put(runs):
-    """bridge.cpu_affinity, read back from the OS for every program (the byte-identical test above
-    compares these two runs: where the chain runs changes nothing in its flight)."""
-    auto, off = runs["mock"].summary["cpu"], runs["mock2"].summary["cpu"]
+    """bridge.cpu_affinity, read back from the OS for every program; where the chain runs changes
+    nothing in its flight (the same bytes as the unpinned runs)."""
+    auto, off = runs["pinned"].summary["cpu"], runs["mock2"].summary["cpu"]
     assert set(auto["programs"]) == set(off["programs"]) == {"sim", "autopilot", "offboard"}
     if len(os.sched_getaffinity(0)) >= 2:  # the tests' own lock directory (conftest.py): a free CPU
         assert auto["pinned_to"] is not None and auto["pinned_after_s"] > 0, auto
         assert all(cpus == [auto["pinned_to"]] for cpus in auto["programs"].values()), auto
     assert off["pinned_to"] is None and off["reason"] == "off (--cpu off)"
     assert all(cpus == sorted(os.sched_getaffinity(0)) for cpus in off["programs"].values()), off
+    assert not _differing_logs(runs["pinned"].out_dir, runs["mock2"].out_dir)
 
 
 def test_the_chain_stops_soon_after_the_companion(runs):
@@ -249,9 +253,10 @@ def test_the_chain_stops_soon_after_the_companion(runs):
     from bridge.mock_run import SIM_MARGIN_S
 
     duration = runs["scenario"].duration_s
-    unpinned = runs["mock2"].summary["mavlink"]["programs"]["sim"]["sim_time_s"]
-    assert unpinned <= duration + 15.0, unpinned
-    pinned = runs["mock"].summary["mavlink"]["programs"]["sim"]["sim_time_s"]
+    for key in ("mock", "mock2"):
+        unpinned = runs[key].summary["mavlink"]["programs"]["sim"]["sim_time_s"]
+        assert unpinned <= duration + 15.0, unpinned
+    pinned = runs["pinned"].summary["mavlink"]["programs"]["sim"]["sim_time_s"]
     assert pinned <= duration + SIM_MARGIN_S + 0.01, pinned
 
 
