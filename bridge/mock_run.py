@@ -687,6 +687,12 @@ def _link_stats(out: Path, step_us: int) -> dict[str, Any]:
                 hil["simulator_cpu_per_step_ms"] = 1e3 * tm["simulator_cpu_s"] / steps if steps else None
             hil["autopilot_answer_mean_ms"] = tm.get("autopilot_answer_mean_ms")
             hil["simulator_step_mean_ms"] = tm.get("simulator_step_mean_ms")
+        if steps:
+            # each quadlink program's CPU time (user + system, while it served) per HIL step: where a
+            # lockstep chain's step goes (a PX4 in the chain reports none)
+            cpu = {"sim": tm.get("simulator_cpu_s"), "autopilot": (ap or {}).get("cpu_s"),
+                   "offboard": (off or {}).get("cpu_s")}
+            hil["cpu_per_step_us"] = {k: 1e6 * float(v) / steps for k, v in cpu.items() if v is not None}
     api_ends = {"autopilot": end(ap_links.get("mavlink0")), "companion": end((off or {}).get("link"))}
     api: dict[str, Any] = {**totals(api_ends), "ends": api_ends}
     st = (off or {}).get("statistics") or {}

@@ -373,10 +373,11 @@ class AutopilotRunResult:
     vehicle_time_us: int
     statistics: dict[str, Any]
     hil_connects: int
+    cpu_s: float = 0.0  # this process's CPU time (user + system) while it served
 
     def as_dict(self) -> dict[str, Any]:
         return {"reason": self.reason, "wall_time_s": self.wall_time_s, "vehicle_time_us": self.vehicle_time_us,
-                "hil_connects": self.hil_connects, "links": self.statistics}
+                "hil_connects": self.hil_connects, "cpu_s": self.cpu_s, "links": self.statistics}
 
 
 def serve_autopilot(core: MockAutopilot, hil: Endpoint, links: Sequence[tuple[Endpoint, int | None]],
@@ -400,6 +401,7 @@ def serve_autopilot(core: MockAutopilot, hil: Endpoint, links: Sequence[tuple[En
     api: list[UdpLink] = []
     hil_link = HilClient(hil, poller)
     wall0 = time.monotonic()
+    cpu0 = time.process_time()
     reason = "stopped"
     clock_ns = time.monotonic_ns
     receive_hil, receive_api = core.receive_hil, core.receive_mavlink
@@ -475,7 +477,8 @@ def serve_autopilot(core: MockAutopilot, hil: Endpoint, links: Sequence[tuple[En
         poller.close()
     statistics = core.link_statistics()
     statistics["udp"] = {f"mavlink{ln.index}": ln.statistics() for ln in api}
-    return AutopilotRunResult(reason, time.monotonic() - wall0, core.t_us, statistics, hil_link.connects)
+    return AutopilotRunResult(reason, time.monotonic() - wall0, core.t_us, statistics, hil_link.connects,
+                              time.process_time() - cpu0)
 
 
 # ----------------------------------------------------------------------------- CLI

@@ -1767,9 +1767,11 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
         if args.gate:
             g = parse_endpoint(args.gate, 0)
             gate = (g.host, g.port)
+        cpu0 = time.process_time()
         phase = serve_offboard(core, (ep.host, ep.port),
                                stop=lambda: stop_flag.is_set() or (stop is not None and stop()),
                                timeout_s=args.timeout, log=say, gate=gate)
+        cpu_s = time.process_time() - cpu0  # this process's CPU time (user + system) while it served
     except OSError as e:
         say(f"cannot listen on {ep.url()}: {e}")
         return 1
@@ -1787,7 +1789,7 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
         from pathlib import Path
 
         summary = {"phase": phase, "result": core.result, "interface": args.interface, "rate_hz": args.rate,
-                   "statistics": st.as_dict(), "link": core.conn.statistics.as_dict(),
+                   "statistics": st.as_dict(), "link": core.conn.statistics.as_dict(), "cpu_s": cpu_s,
                    "reports": [t for _, t in core.reports]}
         Path(args.stats).write_text(json.dumps(summary, indent=2, sort_keys=True, default=str) + "\n")
     return 0 if phase == "done" else 1
