@@ -219,6 +219,140 @@ def socket_round_trips(kind: str, n: int, size: int = SMALL_MESSAGE_BYTES, warmu
     return out
 
 
+# ----------------------------------------------------------------------------- relay chain
+# bytes a step on the mock chain's hops (simulator -> autopilot -> companion -> autopilot -> simulator),
+# ci_smoke's link statistics; a bench measures its own mock run's instead
+MOCK_STEP_BYTES = (444, 331, 55, 93)
+
+
+def _relay_hop(role: str, conn: Any, cpu: int | None, n: int, sizes: tuple[int, int, int, int]) -> None:
+    """Child process of ``relay_chain``: the autopilot's hops (``ap``: TCP from the simulator, UDP to and
+    from the companion, TCP back) or the companion's (``comp``: UDP in, UDP out), one poll and one
+    receive per message, as the mock chain's programs wait, and nothing else."""
+    import select
+
+    if cpu is not None:
+        os.sched_setaffinity(0, {cpu})
+    to_ap, to_comp, to_ap_back, to_sim = sizes
+    u = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    u.bind(("127.0.0.1", 0))
+    u.settimeout(10.0)
+    conn.send(u.getsockname()[1])
+    peer = conn.recv()  # the other UDP end (and, for ap, the simulator's TCP port)
+    buf = bytearray(65536)
+    p = select.poll()
+    try:
+        if role == "comp":
+            u.connect(("127.0.0.1", peer))
+            p.register(u.fileno(), select.POLLIN)
+            out = bytes(to_ap_back)
+            for _ in range(n):
+                if not p.poll(10_000):
+                    return
+                u.recv_into(buf)
+                u.send(out)
+            return
+        u.connect(("127.0.0.1", peer[0]))
+        t = socket.create_connection(("127.0.0.1", peer[1]), timeout=10.0)
+        t.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        p.register(t.fileno(), select.POLLIN)
+        p.register(u.fileno(), select.POLLIN)
+        fwd, back = bytes(to_comp), bytes(to_sim)
+        try:
+            for _ in range(n):
+                got = 0
+                while got < to_ap:
+                    if not p.poll(10_000):
+                        return
+                    k = t.recv_into(buf)
+                    if not k:
+                        return
+                    got += k
+                u.send(fwd)
+                if not p.poll(10_000):
+                    return
+                u.recv_into(buf)
+                t.send(back)
+        finally:
+            t.close()
+    except OSError:
+        pass
+    finally:
+        u.close()
+
+
+def relay_chain(n: int, sizes: tuple[int, int, int, int], cpu: int | None) -> float:
+    """Wall time [us] of one lockstep step through three processes that only relay: this one (the
+    simulator) sends ``sizes[0]`` bytes over TCP to a relay (the autopilot), which sends ``sizes[1]``
+    over UDP to a second (the companion), which answers ``sizes[2]``; ``sizes[3]`` bytes come back over
+    TCP. The mock chain's hops, socket calls and hand-overs with no work between them: its socket
+    floor. ``cpu``: all three pinned to that CPU (None: where the scheduler puts them). Median of 5
+    blocks of ``n // 5`` steps, after a warm-up."""
+    import select
+
+    ctx = mp.get_context("spawn")  # no fork of a process that may hold numba's or dask's threads
+    warm = 500
+    total = warm + 5 * (n // 5)
+    pipes = [ctx.Pipe() for _ in range(2)]
+    procs = [ctx.Process(target=_relay_hop, args=(role, child, cpu, total, sizes), daemon=True)
+             for role, (_parent, child) in zip(("ap", "comp"), pipes)]
+    lst = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    s = None
+    old = os.sched_getaffinity(0) if cpu is not None else None
+    try:
+        lst.bind(("127.0.0.1", 0))
+        lst.listen(1)
+        lst.settimeout(30.0)
+        for pr in procs:
+            pr.start()
+        ports = []
+        for parent, _child in pipes:
+            if not parent.poll(30.0):
+                raise RuntimeError("a relay process did not start")
+            ports.append(parent.recv())
+        pipes[0][0].send((ports[1], lst.getsockname()[1]))
+        pipes[1][0].send(ports[0])
+        s, _ = lst.accept()
+        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        if cpu is not None:
+            os.sched_setaffinity(0, {cpu})
+        out, want = bytes(sizes[0]), sizes[3]
+        buf = bytearray(65536)
+        p = select.poll()
+        p.register(s.fileno(), select.POLLIN)
+        perf = time.perf_counter_ns
+        blocks: list[float] = []
+        t0 = perf()
+        for k in range(total):
+            if k >= warm and (k - warm) % (n // 5) == 0:
+                if k > warm:
+                    blocks.append((perf() - t0) * 1e-3 / (n // 5))
+                t0 = perf()
+            s.send(out)
+            got = 0
+            while got < want:
+                if not p.poll(10_000):
+                    raise RuntimeError("the relay chain stopped answering")
+                r = s.recv_into(buf)
+                if not r:
+                    raise RuntimeError("the relay chain closed")
+                got += r
+        blocks.append((perf() - t0) * 1e-3 / (n // 5))
+        return statistics.median(blocks)
+    finally:
+        if old is not None:
+            os.sched_setaffinity(0, old)
+        if s is not None:
+            s.close()
+        lst.close()
+        for pr, (parent, child) in zip(procs, pipes):
+            if pr.pid is None:  # never started
+                parent.close()
+                child.close()
+            else:
+                _stop_peer(None, pr, parent, child)
+
+
 # ----------------------------------------------------------------------------- codec
 def chain_messages(conn: Any) -> dict[str, Any]:
     """One of each message of the chain's lockstep step, with flight-like values (pymavlink objects)."""
@@ -644,7 +778,15 @@ def mock_run(scenario_path: str, seconds: float | None, cpu: str = "off") -> dic
         "step_wall_us": loop_wall / steps * 1e6 if steps else None,
         "messages_per_step": frames / steps if steps else None,
         "cpu": s.get("cpu"),
+        # each program's CPU time per HIL step (start-up excluded, the boot at real time included)
+        "cpu_per_step_us": hil.get("cpu_per_step_us"),
     }
+    off = (mav.get("programs") or {}).get("offboard") or {}
+    sl, ol = sim.get("link") or {}, off.get("link") or {}
+    if steps and ol.get("frames_in"):
+        # bytes a step on each hop (simulator -> autopilot, -> companion, back, -> simulator): relay_chain's
+        out["step_bytes"] = [int(round(v / steps)) for v in (sl.get("bytes_out", 0), ol.get("bytes_in", 0),
+                                                             ol.get("bytes_out", 0), sl.get("bytes_in", 0))]
     lock = api.get("lockstep_round_trip_ms") or {}
     out["lockstep_wait_ms_mean"] = lock.get("mean")
     out["lockstep_wait_ms_max"] = lock.get("max")
@@ -821,6 +963,30 @@ def run_bench(*, quick: bool = False, scenario: str = "scenarios/paper_simulink.
     res["offboard_latency"]["mock_lockstep_wait_ms_mean"] = mock.get("lockstep_wait_ms_mean")
     res["offboard_latency"]["mock_lockstep_wait_ms_max"] = mock.get("lockstep_wait_ms_max")
 
+    # The chain's socket floor: its four hops, relayed by processes that do nothing else, where the
+    # scheduler puts them and on one CPU (claimed as --cpu auto claims it, so no other run shares it)
+    log("relay chain (the mock chain's hops, no work), unpinned and on one CPU ...")
+    sizes = tuple(mock.get("step_bytes") or MOCK_STEP_BYTES)
+    n_relay = 2000 if quick else 10000
+    relay: dict[str, Any] = {"step_bytes": list(sizes), "steps": n_relay}
+    relay["step_us"] = relay_chain(n_relay, sizes, None)
+    from .cpu_affinity import claim_cpu
+
+    claim = claim_cpu("auto")
+    try:
+        relay["pinned_cpu"] = claim.cpu
+        relay["pinned_step_us"] = relay_chain(n_relay, sizes, claim.cpu) if claim.cpu is not None else None
+    finally:
+        claim.release()
+    if mock.get("hil_step_us"):
+        relay["real_time_factor"] = mock["hil_step_us"] / relay["step_us"]
+        relay["mock_fraction"] = (mock.get("real_time_factor") or 0.0) / relay["real_time_factor"]
+        if relay["pinned_step_us"]:
+            relay["pinned_real_time_factor"] = mock["hil_step_us"] / relay["pinned_step_us"]
+            if pinned and res["mock_pinned"].get("real_time_factor"):
+                relay["mock_pinned_fraction"] = res["mock_pinned"]["real_time_factor"] / relay["pinned_real_time_factor"]
+    res["relay_floor"] = relay
+
     # The chain's floor: per HIL step each message encoded and decoded once, and two round trips
     # (simulator <-> autopilot over TCP, autopilot <-> companion over UDP).
     mps = mock.get("messages_per_step")
@@ -912,6 +1078,21 @@ def table_rows(r: dict[str, Any]) -> list[tuple[str, str, str]]:
         if fl.get("socket_real_time_factor"):
             rows.append(("socket floor alone (2 loopback round trips a step)", _fmt(fl["socket_real_time_factor"], "x RT", 0),
                          f"{fl['socket_step_us']:.1f} us a step: what is left when framing costs nothing"))
+    rf = r.get("relay_floor")
+    if rf:
+        rows.append(("relay floor: the mock chain's 4 hops, no work", _fmt(rf.get("real_time_factor"), "x RT", 1),
+                     f"{_fmt(rf['step_us'], ' us', 1)} a step where the scheduler puts the 3 processes; mock at "
+                     f"{_fmt(100 * (rf.get('mock_fraction') or math.nan), ' %', 0)} of it"))
+        if rf.get("pinned_step_us"):
+            rows.append(("relay floor on one CPU", _fmt(rf.get("pinned_real_time_factor"), "x RT", 0),
+                         f"{_fmt(rf['pinned_step_us'], ' us', 1)} a step"
+                         + (f"; the pinned mock at {100 * rf['mock_pinned_fraction']:.0f} % of it"
+                            if rf.get("mock_pinned_fraction") else "")))
+    for key, label in (("mock", "unpinned"), ("mock_pinned", "on one CPU")):
+        cps = (r.get(key) or {}).get("cpu_per_step_us")
+        if cps:
+            rows.append((f"mock chain CPU per HIL step, {label}", _fmt(sum(cps.values()), " us", 0),
+                         ", ".join(f"{k} {v:.0f}" for k, v in cps.items()) + " us (boot at real time included)"))
     px = r.get("px4")
     if px and px.get("status") != "failed":
         rows.append((f"PX4 {px['version']} lockstep chain (paper_px4)", _fmt(px["real_time_factor"], "x RT", 2),

@@ -34,6 +34,8 @@ REQUIRED = (
     "peak_rss_mib",
     "floor.real_time_factor",
     "floor.socket_real_time_factor",
+    "relay_floor.step_us",
+    "relay_floor.real_time_factor",
     "whole_run.beyond_loop_s_figures_median",
     "whole_run.beyond_loop_s_no_figures_median",
 )
@@ -115,3 +117,21 @@ def test_a_json_path_that_cannot_be_written_is_refused_before_measuring(tmp_path
     assert proc.returncode == 2
     assert "cannot write there" in proc.stderr and "Traceback" not in proc.stderr
     assert "hot-path steps" not in proc.stderr  # refused before any measurement started
+
+
+def test_the_relay_floor_relays_the_mock_chains_own_bytes_and_leaves_no_process(bench: dict) -> None:
+    """bench.relay_chain: the mock chain's four hops (its measured bytes a step) through three processes
+    that do nothing else, where the scheduler puts them and on one CPU; every process it started is gone."""
+    import multiprocessing
+
+    from bridge.bench import relay_chain
+
+    rf, mk = bench["relay_floor"], bench["mock"]
+    assert rf["step_bytes"] == mk["step_bytes"] and all(b > 0 for b in rf["step_bytes"])
+    # the sensors out are the biggest hop; the setpoint the smallest (the chain's shape, not a speed)
+    assert rf["step_bytes"][0] == max(rf["step_bytes"]) and rf["step_bytes"][2] == min(rf["step_bytes"])
+    assert rf["real_time_factor"] == pytest.approx(mk["hil_step_us"] / rf["step_us"])
+    assert set(mk["cpu_per_step_us"]) == {"sim", "autopilot", "offboard"}
+    us = relay_chain(500, (40, 30, 20, 10), None)
+    assert math.isfinite(us) and us > 0
+    assert multiprocessing.active_children() == []
