@@ -118,6 +118,30 @@ def _to_sel(mask: int) -> int:
     return (selectors.EVENT_READ if mask & POLLIN else 0) | (selectors.EVENT_WRITE if mask & POLLOUT else 0)
 
 
+def _end_orderly(sock: socket.socket, linger_s: float) -> None:
+    """Our end of a TCP link: a FIN first (shutdown), then what the peer still sends read and dropped
+    until its own FIN, for at most ``linger_s``. Draining before a plain close is not enough: in
+    lockstep the simulator answers our last HIL_ACTUATOR_CONTROLS with one more step's sensors, and
+    bytes that arrive after close() are answered with a reset."""
+    try:
+        sock.shutdown(socket.SHUT_WR)
+    except OSError:
+        return  # not connected any more
+    end = time.monotonic() + linger_s
+    p = select.poll()
+    p.register(sock.fileno(), POLLIN)
+    try:
+        sock.setblocking(False)
+        while True:
+            left = end - time.monotonic()
+            if left <= 0 or not p.poll(max(1, int(left * 1000))):
+                return
+            if not sock.recv(65536):
+                return  # the peer's FIN: both ends closed in order
+    except OSError:  # reset, or nothing more (EAGAIN after a spurious wake-up is retried by the loop)
+        pass
+
+
 def _drain(sock: socket.socket, max_reads: int = 64) -> None:
     """Read and drop what is waiting: a TCP socket closed with unread bytes sends a reset instead of
     an orderly end, and the simulator would report "connection reset by peer" for a clean stop (in
@@ -147,10 +171,15 @@ class HilClient:
         self.connects = 0
         self.bytes_in = self.bytes_out = 0
 
-    def close(self) -> None:
+    def close(self, linger_s: float = 0.0) -> None:
+        """Close the link; ``linger_s`` > 0 on a connected TCP link: end it in order (``_end_orderly``),
+        as at the end of a run, so the simulator sees our FIN and not a reset."""
         if self.sock is not None:
             self.poller.unregister(self.fd)
-            _drain(self.sock)
+            if linger_s > 0 and self.tcp and self.connected and not self._connecting:
+                _end_orderly(self.sock, linger_s)
+            else:
+                _drain(self.sock)
             self.sock.close()
         self.sock = None
         self.fd = -1
@@ -471,7 +500,7 @@ def serve_autopilot(core: MockAutopilot, hil: Endpoint, links: Sequence[tuple[En
                 statustext(sev, text)
                 statustexts_shown += 1
     finally:
-        hil_link.close()
+        hil_link.close(linger_s=0.5)
         for ln in api:
             ln.close()
         poller.close()
