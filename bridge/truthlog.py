@@ -79,7 +79,13 @@ class TruthLog:
             self._packed = packed
             self._D = motor_delta_params(self._deltas) if self._deltas is not None else np.zeros(0)
             self._speed_loop = bool(packed.G[G_SPEED_LOOP])
-            self._kernel = _truth_row
+            # compiled (or loaded from numba's cache) now, on a scratch row, not in the first step's write
+            args = (np.zeros_like(self._row), self.n, packed.X, packed.M, packed.F, packed.MOT, packed.bat,
+                    packed.eul, packed.lawS, self._D, self._speed_loop, False, _NAN, 0)
+            _truth_row(*args)
+            from .mavlink.plant import direct_entry
+
+            self._kernel = direct_entry(_truth_row, args)  # its overload, without numba's dispatch
             self.write = self._write_compiled  # type: ignore[method-assign]
 
     def _write_compiled(self) -> None:
@@ -89,10 +95,6 @@ class TruthLog:
         args = (self._row, self.n, P.X, P.M, P.F, P.MOT, P.bat, P.eul, P.lawS, self._D, self._speed_loop,
                 bool(tr.crashed), _NAN if off is None else float(off), int(tr.t_us))
         self._kernel(*args)
-        if self._kernel is _truth_row:  # compiled now: its overload, without numba's dispatch (plant.direct_entry)
-            from .mavlink.plant import direct_entry
-
-            self._kernel = direct_entry(_truth_row, args)
         self.writer.write_row(self._row)
 
     def write(self) -> None:

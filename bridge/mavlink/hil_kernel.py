@@ -351,9 +351,17 @@ class LeanHilStep:
         self.absorb_only()  # compile (or load numba's cache) now, not in the first HIL step
         self.SST[:] = 0.0
         decode_actuators(self._rx_u8, 0, self.f4, self.u4, self.controls, self.head)  # the same for a buffer
+        decode_actuators(b"", 0, self.f4, self.u4, self.controls, self.head)  # and for bytes (actuators)
         # the kernels' compiled overloads, called without numba's type dispatch (plant.direct_entry)
         self._decode_rx = direct_entry(decode_actuators, (self._rx_u8, 0, self.f4, self.u4, self.controls, self.head))
-        self._encode = encode_step  # its overload once the first step has compiled it (encode_due)
+        # encode_step compiled (or loaded from numba's cache) now too, on copies of the state it changes, so that
+        # the first HIL step does not pay for it
+        plan = np.zeros(len(KIND_OF_MSG), dtype=np.int64)
+        P = self.P
+        args = (np.zeros_like(self.tx), 0, self.epoch_us, 0, plan, 0, self.SST.copy(), P.sout.copy(), P.acc.copy(),
+                P.X.copy(), P.M.copy(), self.H, np.zeros_like(self.pay), self.f4, self.u4)
+        encode_step(*args)
+        self._encode = direct_entry(encode_step, args)  # the overload (encode_due's calls have these types)
 
     def actuators(self, data: bytes) -> tuple[int, int, int, list[float]] | None:
         """(time_usec, flags, mode, controls) of ``data`` when it is exactly one unsigned MAVLink 2
@@ -402,8 +410,6 @@ class LeanHilStep:
         args = (self.tx, t_us, self.epoch_us, mav.seq, arr, k, SST, P.sout, P.acc, P.X, P.M, self.H, self.pay,
                 self.f4, self.u4)
         size = self._encode(*args)
-        if self._encode is encode_step:
-            self._encode = direct_entry(encode_step, args)
         frames = int(SST[S_FRAMES])
         mav.seq = (mav.seq + frames) & 0xFF
         st.frames_out += frames

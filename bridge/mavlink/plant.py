@@ -147,14 +147,22 @@ class CompiledPlant:
             else:  # the take-off, once known, stays (TakeoffClockWind keeps its t0 the same way)
                 t0 = self._t0 = int(s)
                 self._start_us = None
-        if self.packed.ensure_noise(duration_us // phys):
+        self.ensure_noise(duration_us)
+        self._advance(duration_us, t0, 1 if self.sim._armed else 0, *self._args)
+        self._t_us += duration_us
+        self._sync_truth()
+
+    def ensure_noise(self, duration_us: int) -> None:
+        """Enough pre-drawn noise for an advance of ``duration_us`` (drawn as the advance itself would)."""
+        if self.packed.ensure_noise(duration_us // self._phys_us):
             self._args = self.packed.args()
             # new noise buffers: the overload is looked up again for their types (the dispatcher if none)
             self._advance = direct_entry(plant_advance, (0, -1, 0, *self._args))
-        self._advance(duration_us, t0, 1 if self.sim._armed else 0, *self._args)
-        self._t_us = t = self._t_us + duration_us
+
+    def _sync_truth(self) -> None:
+        """The truth's scalars after the kernel advanced to ``_t_us`` (also after sim_fast's steps)."""
         X, tr = self.X, self.truth
-        tr.t_us = t
+        tr.t_us = self._t_us
         tr.battery_voltage_V, tr.battery_current_A = self.bat.tolist()[:2]
         tr.thrust_N = float(X[self._i_thrust])
         tr.landed = X[self._i_landed] != 0.0

@@ -63,6 +63,17 @@ simulator does changes in between). ``timing`` then counts
 ``simulator_compute_s`` from the answer read (its decode included) to the
 step's sensors sent: the whole critical path but the kernel's wake-up.
 
+The compiled steady loop (``quadlink sim``; ``serve_hil(compiled_steady=True)``
+on a compiled plant, with the compiled truth log or none; with a companion gate
+between two of its reads, ``CompanionGate.fast_limits``):
+the fast path's steps run inside one compiled call (``sim_fast.steady_loop``:
+the wait, the receive, the decode, the step, the frames, the send and the
+truth row, on libc's socket calls), which comes back here only for what is
+not the steady step (that answer then goes to ``step_on_answer``), a client
+knocking on the listener (it watches it, so its slice is ``_STEADY_SLICE_S``)
+or ``stop``'s 50 ms bound. The same bytes, rows and counters
+(tests/test_sim_steady_loop.py), and no Python in a steady step.
+
 ``--hil`` listens on 127.0.0.1 unless another address is given; a
 non-loopback one prints a warning on stderr.
 
@@ -94,7 +105,8 @@ from .core import mavlink2
 from .hil import HilConfig, HilSimulatorCore
 from .transport import TcpServer, UdpEndpoint, exposure_warning, open_server, parse_endpoint
 
-__all__ = ["Pacer", "HilRunResult", "TakeoffClockWind", "serve_hil", "add_arguments", "run_from_args", "cli_main"]
+__all__ = ["Pacer", "HilRunResult", "TakeoffClockWind", "FirstThrustClock", "serve_hil", "add_arguments",
+           "run_from_args", "cli_main"]
 
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130  # quadlink's convention (bridge/cli.py): stopped by SIGINT/SIGTERM
@@ -103,6 +115,9 @@ _MAX_LAG_S = 0.1
 _FAST_SLICE_S = 0.02  # the fast path hands back to the general loop's poll (the listener) this often
 _RECV_SIZE = 65536
 _GATE_READ_S = 0.005  # the companion gate reads its stamps at least this often (its release is that exact)
+_FAST_STOP_S = 0.045  # the compiled steady loop's waits end this long after a stop check (the 50 ms bound)
+# sim_fast's loop watches the listener itself: the general loop's turn only this often (or when a client knocks)
+_STEADY_SLICE_S = 1.0
 
 
 class Pacer:
@@ -156,6 +171,18 @@ class TakeoffClockWind:
                 return np.zeros(3)
             self.t0_us = t0
         return self.inner.velocity(t_us - t0, position_m)
+
+
+class FirstThrustClock:
+    """``TakeoffClockWind``'s start: the first armed thrust of ``cores[0]`` (None before it, or before the core is
+    built). A type of its own so that sim_fast, which computes that first thrust itself, knows the wind waits
+    for it."""
+
+    def __init__(self, cores: list[HilSimulatorCore]) -> None:
+        self.cores = cores
+
+    def __call__(self) -> int | None:
+        return self.cores[0].statistics.first_thrust_us if self.cores else None
 
 
 @dataclass
@@ -230,6 +257,16 @@ class CompanionGate:
         return (self.latest_us is not None and t_us - self.latest_us > self.lag_us
                 and time.monotonic() - self._last_wall < self.release_s)
 
+    def fast_limits(self, t_us: int) -> tuple[int, float] | None:
+        """(simulator time, wall time) up to which ``holding`` returns False without reading the socket,
+        seen from a simulator at ``t_us`` that holding() has just let step: what sim_fast's loop may step
+        through before asking again. None when every holding() reads (no stamp yet, or released: past
+        the lag with the stamps stopped)."""
+        latest = self.latest_us
+        if latest is None or t_us - latest > self.lag_us:
+            return None
+        return latest + self.lag_us, self._drained_at + _GATE_READ_S
+
     def wait(self, timeout_s: float) -> None:
         import select
 
@@ -257,14 +294,31 @@ def serve_hil(
     log: Callable[[str], None] | None = None,
     on_step: Callable[[], None] | None = None,
     gate: CompanionGate | None = None,
+    truth_log: Any = None,
+    compiled_steady: bool = False,
 ) -> HilRunResult:
     """Run the HIL endpoint until ``stop()``, the duration, or (optionally) a disconnect.
 
     Never blocks longer than 50 ms without checking ``stop``. The transport is
-    not closed here (its owner does).
+    not closed here (its owner does). ``truth_log`` (a bridge.truthlog.TruthLog)
+    is written after every step (``on_step`` then defaults to its ``write``);
+    ``compiled_steady`` runs the steady lockstep in sim_fast's compiled loop
+    where it applies (module docstring, "The fast path").
     """
     say = log or (lambda _m: None)
+    if truth_log is not None and on_step is None:
+        on_step = truth_log.write
     pacer = Pacer(speed)
+    steady = None  # sim_fast.SteadyLoop: the same steps, many per call, when it covers this run
+    if (compiled_steady and speed == 0 and core.config.lockstep
+            and (on_step is None or (truth_log is not None and on_step == truth_log.write))):
+        from . import sim_fast  # numba's, imported only here
+
+        try:
+            steady = sim_fast.SteadyLoop(core, transport, truth_log)  # compiled (or loaded) here, before the clocks
+        except NotImplementedError:
+            steady = None
+        steady_on, untaken, no_gate = sim_fast.CARRY_ON, sim_fast.R_UNTAKEN, sim_fast.NO_GATE
     boot_pacer = Pacer(1.0)  # the boot: real time at most (below)
     sim = core.sim
     t_start = sim.t_us
@@ -276,12 +330,16 @@ def serve_hil(
     step_us = core.config.step_us
     compute_s = answer_wait_s = overlapped_s = 0.0
     answered = 0
+    compiled_steps = 0  # of them, the steps sim_fast's compiled loop took
     # the steady lockstep's fast path: unpaced, on a transport that has it (TcpServer.recv_into)
     fast = pacer.speed == 0 and core.config.lockstep and hasattr(transport, "recv_into")
+    if not fast:
+        steady = None
     if fast:
         fast_ready, recv_into, send = transport.fast_ready, transport.recv_into, transport.send
         step_on_answer, statistics, monotonic = core.step_on_answer, core.statistics, time.monotonic
         buf = bytearray(_RECV_SIZE)
+    t_end_us = t_start + duration_us if duration_us is not None else 2**62
     t_sent: float | None = None  # when the last step's sensors went out, until the answer makes us ready
     while True:
         if stop():
@@ -359,15 +417,37 @@ def serve_hil(
                 # the answer, the step it grants, the send; then, off the critical path, the truth row and
                 # what the general loop checks before it waits. Back to the general loop for anything else.
                 slice_end = t_sent + _FAST_SLICE_S
+                steady_end = t_sent + _STEADY_SLICE_S
                 while True:
                     if (stop() or (duration_us is not None and sim.t_us - t_start >= duration_us)
-                            or core.safing or not fast_ready() or t_sent >= slice_end
+                            or core.safing or not fast_ready()
                             or (not flag_warned and statistics.autopilot_lockstep_flag is False)
                             or (gate is not None and gate.holding(sim.t_us))):
                         break
-                    n = recv_into(buf)
-                    if not n:
-                        break  # nothing within 50 ms, or the autopilot left: the general loop's poll says
+                    compiled = steady is not None and steady.usable()
+                    if compiled:  # and the gate's limits (None: this step on the Python path)
+                        gate_limits = no_gate if gate is None else gate.fast_limits(sim.t_us)
+                        compiled = gate_limits is not None
+                    if t_sent >= (steady_end if compiled else slice_end):
+                        break
+                    if compiled:
+                        # many steps in one call (sim_fast); back here for what needs Python
+                        code = steady.run(buf, t_sent, steady_end, monotonic() + _FAST_STOP_S, t_end_us,
+                                          gate_limits)
+                        c_s, w_s, o_s, k = steady.timing()
+                        compute_s, answer_wait_s, overlapped_s, answered = (
+                            compute_s + c_s, answer_wait_s + w_s, overlapped_s + o_s, answered + k)
+                        compiled_steps += k
+                        t_sent = steady.t_sent
+                        if code in steady_on:
+                            continue  # its loose ends folded in (or a signal): check, then on
+                        if code != untaken:
+                            break  # the slice, the duration, silence, a failed or closed socket
+                        n = steady.rx_n  # an answer that is not the steady one: the general step takes it
+                    else:
+                        n = recv_into(buf)
+                        if not n:
+                            break  # nothing within 50 ms, or the autopilot left: the general loop's poll says
                     t_in = monotonic()
                     data = step_on_answer(buf, n)
                     if data is None:  # no step (a stale answer, a command, garbage, half a frame): what
@@ -395,7 +475,7 @@ def serve_hil(
         hil=core.statistics.as_dict(), link=core.conn.statistics.as_dict(),
         transport=transport.statistics.as_dict(), crashed=bool(getattr(sim.truth, "crashed", False)),
         timing={"simulator_compute_s": compute_s, "autopilot_answer_wait_s": answer_wait_s,
-                "answered_steps": answered,
+                "answered_steps": answered, "compiled_steps": compiled_steps,
                 "autopilot_answer_mean_ms": 1e3 * answer_wait_s / answered if answered else None,
                 "simulator_step_mean_ms": 1e3 * compute_s / max(core.statistics.steps, 1),
                 # the simulator's work after a step's sensors went out, done while the autopilot works
@@ -498,7 +578,7 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
     sim = _build_simulator(scenario)
     cores: list[HilSimulatorCore] = []  # the core, once built (the take-off clock asks it)
     if args.wind_clock == "takeoff":
-        sim.wind = TakeoffClockWind(sim.wind, lambda: cores[0].statistics.first_thrust_us if cores else None)
+        sim.wind = TakeoffClockWind(sim.wind, FirstThrustClock(cores))
     plant: Any = sim
     if getattr(args, "physics", "compiled") == "compiled":
         # one compiled call per HIL step (bridge.mavlink.plant); the Python Simulator where it cannot
@@ -543,7 +623,7 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
         result = serve_hil(core, transport, speed=args.speed, duration_us=duration_us, gate=gate,
                            stop=lambda: stop_flag.is_set() or (stop is not None and stop()),
                            exit_on_disconnect=args.exit_on_disconnect, log=say,
-                           on_step=truth_log.write if truth_log is not None else None)
+                           truth_log=truth_log, compiled_steady=True)
         summary = result.as_dict()
         link = summary["link"]
         say(f"stopped ({result.reason}) at t = {result.sim_time_us * 1e-6:.3f} s sim, "

@@ -67,6 +67,7 @@ from __future__ import annotations
 
 import errno
 import ipaddress
+import os
 import select
 import selectors
 import socket
@@ -245,30 +246,68 @@ class TcpServer:
             return
         if not self._out:
             # nothing queued (every lockstep step): straight to the socket, the rest queued
+            why = ""
             try:
-                n = sock.send(data, _DONTWAIT)
+                n: int | None = sock.send(data, _DONTWAIT)
             except (BlockingIOError, InterruptedError):
                 n = 0
             except OSError as e:
-                if e.errno not in (errno.EAGAIN, errno.EWOULDBLOCK):
-                    self.statistics.bytes_dropped += len(data)
-                    self._drop_client(self._pending, f"send error: {e}")
-                    return
-                n = 0
-            self.statistics.bytes_sent += n
-            if n == len(data):
-                return
-            self._out += memoryview(data)[n:]
-            self._sel.modify(sock, selectors.EVENT_READ | selectors.EVENT_WRITE, "client")
-            self._want = selectors.EVENT_READ | selectors.EVENT_WRITE
-        else:
-            self._out += data
-            events: list[Event] = []
-            self._flush(events)
-            self._pending.extend(events)
+                n = 0 if e.errno in (errno.EAGAIN, errno.EWOULDBLOCK) else None
+                why = str(e)
+            self._sent(data, n, why)
+            return
+        self._out += data
+        events: list[Event] = []
+        self._flush(events)
+        self._pending.extend(events)
+        self._check_overflow()
+
+    def _sent(self, data: bytes, n: int | None, why: str) -> None:
+        """``data``'s first send (nothing was queued) sent ``n`` bytes (None: failed, ``why``): the rest queued."""
+        sock = self._client
+        assert sock is not None
+        if n is None:
+            self.statistics.bytes_dropped += len(data)
+            self._drop_client(self._pending, f"send error: {why}")
+            return
+        self.statistics.bytes_sent += n
+        if n == len(data):
+            return
+        self._out += memoryview(data)[n:]
+        self._sel.modify(sock, selectors.EVENT_READ | selectors.EVENT_WRITE, "client")
+        self._want = selectors.EVENT_READ | selectors.EVENT_WRITE
+        self._check_overflow()
+
+    def _check_overflow(self) -> None:
         if len(self._out) > self.max_queued_bytes:
             self.statistics.overflow_disconnects += 1
             self._drop_client(self._pending, "peer stopped reading (send queue overflow)")
+
+    def client_fd(self) -> int:
+        """The client's file descriptor (-1: none), for a compiled receive and send (sim_fast: its failures
+        come back through ``fast_recv_failed`` and ``fast_send_rest``)."""
+        return self._client.fileno() if self._client is not None else -1
+
+    def listener_fd(self) -> int:
+        """The listener's file descriptor while ``poll`` watches it (-1: not now), for a compiled wait that
+        hands back to ``poll`` when a client knocks."""
+        return self._listener.fileno() if self._listening and not self._closed else -1
+
+    def fast_recv_failed(self, result: int, err: int) -> None:
+        """What ``recv_into`` does when its receive returned ``result`` (0: EOF; < 0: failed with ``err``)."""
+        if result < 0 and err in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EINTR):
+            return
+        if result < 0:
+            self._drop_client(self._pending, f"receive error: {OSError(err, os.strerror(err))}")
+        else:
+            self._drop_client(self._pending, "peer closed the connection")
+
+    def fast_send_rest(self, data: bytes, result: int, err: int) -> None:
+        """What ``send(data)`` does after its first send returned ``result`` (< 0: failed with ``err``)."""
+        if result >= 0 or err in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EINTR):
+            self._sent(data, max(result, 0), "")
+        else:
+            self._sent(data, None, str(OSError(err, os.strerror(err))))
 
     def fast_ready(self) -> bool:
         """Whether ``recv_into`` may serve now: a client, no newcomer held, no event pending, nothing queued."""
