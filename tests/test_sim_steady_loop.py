@@ -101,7 +101,7 @@ def _serve(tmp_path: Path, name: str, compiled: bool, gate=None):
     plant = compiled_plant(sim) or sim
     core = HilSimulatorCore(plant, HilConfig.for_step(1000, boot_steps=1))
     cores.append(core)
-    log = TruthLog(str(tmp_path / f"{name}.f64"), plant, lambda: core.statistics.autopilot_clock_offset_us, sc)
+    log = TruthLog(str(tmp_path / f"{name}.f64"), plant, core.clock_offset_us, sc)
     python_steps = [0]  # steps the Python step took (the rest: the compiled loop)
     step_on_answer, step = core.step_on_answer, core.step
 
@@ -183,7 +183,7 @@ def test_the_compiled_steady_loop_sees_stop_within_its_bound_under_periodic_sign
     sc = load_scenario(str(REPO / "scenarios" / "ci_smoke.yaml"))
     plant = compiled_plant(_build_simulator(sc)) or _build_simulator(sc)
     core = HilSimulatorCore(plant, HilConfig.for_step(1000, boot_steps=1))
-    log = TruthLog(str(tmp_path / "t.f64"), plant, lambda: core.statistics.autopilot_clock_offset_us, sc)
+    log = TruthLog(str(tmp_path / "t.f64"), plant, core.clock_offset_us, sc)
     tr = TcpServer("127.0.0.1", 0)
     stop = threading.Event()
     stopped_at: list[float] = []
@@ -300,3 +300,47 @@ def test_behind_a_companion_gate_the_compiled_loop_steps_as_the_python_steps_and
     assert holds_c >= 1 and holds_p >= 1  # the quiet stretch held the simulator until the gate let go
     if JIT_ENABLED:
         assert py_c < STEPS // 2, py_c
+
+
+@pytest.mark.parametrize("hostile", ["time_usec near 2**64", "a gate stamp near 2**63"])
+def test_a_hostile_clock_value_leaves_the_compiled_loop_serving_as_the_python_steps(tmp_path: Path, hostile) -> None:
+    """An answer whose time_usec is beyond int64 (the field is uint64), or a companion stamp at 2**63 - 1,
+    is taken as the Python step takes it (a clock offset Python keeps, a gate that holds nothing back):
+    the simulator serves every step on both paths, and sends the same bytes."""
+    from bridge.mavlink.sim_server import CompanionGate
+
+    runs = []
+    for name, compiled in (("compiled", True), ("python", False)):
+        gate = None
+        if hostile.startswith("a gate"):
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+                probe.bind(("127.0.0.1", 0))
+                port = probe.getsockname()[1]
+            gate = CompanionGate(port)
+        core, tr, log, stop, th, out, _ = _serve(tmp_path, name, compiled, gate=gate)
+        ap = ScriptedAutopilot(tr.port, {})
+        answer = ap.answer
+        stamp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+
+        def hostile_answer(k: int, t_us: int) -> bytes:
+            if k == 100 and gate is None:
+                t_us = 2**64 - 1
+            if k == 100 and gate is not None:
+                stamp.sendto((2**63 - 1).to_bytes(8, "little", signed=True), ("127.0.0.1", port))
+            return answer(k, t_us)
+
+        ap.answer = hostile_answer  # type: ignore[method-assign]
+        try:
+            ap.run(300)
+        finally:
+            stop.set()
+            th.join(TIMEOUT_S)
+            ap.sock.close()
+            stamp.close()
+            tr.close()
+            log.close()
+            if gate is not None:
+                gate.close()
+        assert "result" in out and len(ap.times) == 300, (name, out)
+        runs.append(bytes(ap.received))
+    assert runs[0] == runs[1]

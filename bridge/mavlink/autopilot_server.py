@@ -130,16 +130,18 @@ def _end_orderly(sock: socket.socket, linger_s: float) -> None:
     end = time.monotonic() + linger_s
     p = select.poll()
     p.register(sock.fileno(), POLLIN)
-    try:
-        sock.setblocking(False)
-        while True:
-            left = end - time.monotonic()
+    sock.setblocking(False)
+    while True:
+        left = end - time.monotonic()
+        try:
             if left <= 0 or not p.poll(max(1, int(left * 1000))):
                 return
             if not sock.recv(65536):
                 return  # the peer's FIN: both ends closed in order
-    except OSError:  # reset, or nothing more (EAGAIN after a spurious wake-up is retried by the loop)
-        pass
+        except (BlockingIOError, InterruptedError):
+            continue  # a spurious wake-up or a signal: wait on for what is left of the bound
+        except OSError:
+            return  # reset by the peer: nothing more to wait for
 
 
 def _drain(sock: socket.socket, max_reads: int = 64) -> None:

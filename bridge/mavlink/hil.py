@@ -541,6 +541,11 @@ class HilSimulatorCore:
                     st.boot_bound_reached = True
         self._run_step()
 
+    def clock_offset_us(self) -> int | None:
+        """The autopilot's clock minus ours, as last measured (HIL_ACTUATOR_CONTROLS.time_usec): the truth
+        log's ``clock_offset`` (a bound method, so that sim_fast can see the log takes this core's)."""
+        return self.statistics.autopilot_clock_offset_us
+
     def step_on_answer(self, buf: bytearray, n: int) -> bytes | None:
         """The steady lockstep's turn in one call: take ``buf[:n]`` (bytes from the autopilot, in a buffer
         the caller reuses) as ``receive_data`` takes them and, when they grant a step, run it

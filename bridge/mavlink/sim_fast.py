@@ -37,6 +37,8 @@ from __future__ import annotations
 import errno
 import select
 import socket
+import struct
+import sys
 import time
 from typing import Any
 
@@ -314,10 +316,15 @@ class SteadyLoop:
             raise NotImplementedError("not the lean step on a compiled plant")
         if not hasattr(transport, "client_fd") or not core.config.lockstep:
             raise NotImplementedError("not a lockstep TcpServer")
-        if truth_log is not None and getattr(truth_log, "_packed", None) is None:
-            raise NotImplementedError("the truth log is not the compiled one")
-        if (select.POLLIN, socket.MSG_DONTWAIT, time.CLOCK_MONOTONIC, errno.EINTR) != (
-                _POLLIN, _MSG_DONTWAIT, _CLOCK_MONOTONIC, _EINTR):
+        if truth_log is not None and (getattr(truth_log, "_packed", None) is None or truth_log.sim is not plant
+                                      or truth_log.clock_offset != core.clock_offset_us):
+            # (the loop writes this plant's row with this core's clock offset)
+            raise NotImplementedError("the truth log is not the compiled one of this plant and core")
+        if (not sys.platform.startswith("linux") or sys.byteorder != "little" or struct.calcsize("l") != 8
+                or (select.POLLIN, socket.MSG_DONTWAIT, time.CLOCK_MONOTONIC, errno.EINTR) != (
+                _POLLIN, _MSG_DONTWAIT, _CLOCK_MONOTONIC, _EINTR)):
+            # (pollfd's events/revents read as one little-endian int32, a 64-bit nfds_t and timespec, glibc's or
+            # musl's __errno_location)
             raise NotImplementedError("this platform's poll/send/clock constants are not the ones compiled in")
         if core.n_motors > 16:
             raise NotImplementedError("more motors than HIL_ACTUATOR_CONTROLS has controls")
@@ -365,7 +372,8 @@ class SteadyLoop:
         core, plant = self.core, self.plant
         return (not core.conn.pending_bytes and not core._out and not core._credit and not core.safing
                 and core.autopilot_seen and core.actuator_seen and self._wind_clock_known()
-                and not any(s.once for s in core._streams) and len(core.conn._last_seq) <= MAX_KEYS)
+                and not any(s.once for s in core._streams) and len(core.conn._last_seq) <= MAX_KEYS
+                and _fits(core.statistics.autopilot_clock_offset_us))
 
     def _wind_clock_known(self) -> bool:
         """The plant's wind clock is fixed, or waits for this core's first thrust (which the loop computes)."""
@@ -405,8 +413,11 @@ class SteadyLoop:
         T[T_SENT], T[T_SLICE_END], T[T_STOP_BY] = t_sent, slice_end, stop_by
         I[I_GATE_T], T[T_GATE_WALL] = gate
         T[T_COMPUTE] = T[T_WAIT] = T[T_OVERLAPPED] = 0.0
-        code = self._call(self._rx_u8)
-        self._fold(code)
+        code = R_INTERRUPTED  # what the kernel's state says when a signal handler raises on its way back
+        try:
+            code = self._call(self._rx_u8)
+        finally:  # the steps it took, into the Python objects, even then (its plant already moved on)
+            self._fold(code)
         return code
 
     def _fold(self, code: int) -> None:
@@ -482,6 +493,11 @@ class SteadyLoop:
     def timing(self) -> tuple[float, float, float, int]:
         """(compute_s, answer_wait_s, overlapped_s, answered) of the last run."""
         return float(self.T[T_COMPUTE]), float(self.T[T_WAIT]), float(self.T[T_OVERLAPPED]), self._answered
+
+
+def _fits(v: int | None) -> bool:
+    """None, or an int the loop's int64 state holds (a hostile time_usec near 2**64 makes a clock offset beyond)."""
+    return v is None or -2**62 <= v <= 2**62
 
 
 def _add(d: dict[str, int], name: str, c: Any) -> None:

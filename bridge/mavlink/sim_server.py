@@ -115,6 +115,7 @@ _MAX_LAG_S = 0.1
 _FAST_SLICE_S = 0.02  # the fast path hands back to the general loop's poll (the listener) this often
 _RECV_SIZE = 65536
 _GATE_READ_S = 0.005  # the companion gate reads its stamps at least this often (its release is that exact)
+_SILENT_S = 0.05  # the fast path's receive waits this long for an answer before the general loop's turn
 _FAST_STOP_S = 0.045  # the compiled steady loop's waits end this long after a stop check (the 50 ms bound)
 # sim_fast's loop watches the listener itself: the general loop's turn only this often (or when a client knocks)
 _STEADY_SLICE_S = 1.0
@@ -265,7 +266,8 @@ class CompanionGate:
         latest = self.latest_us
         if latest is None or t_us - latest > self.lag_us:
             return None
-        return latest + self.lag_us, self._drained_at + _GATE_READ_S
+        # (a stamp near 2**63, hostile or broken, must not overflow the loop's int64 limit)
+        return min(latest + self.lag_us, 2**62), self._drained_at + _GATE_READ_S
 
     def wait(self, timeout_s: float) -> None:
         import select
@@ -319,6 +321,7 @@ def serve_hil(
         except NotImplementedError:
             steady = None
         steady_on, untaken, no_gate = sim_fast.CARRY_ON, sim_fast.R_UNTAKEN, sim_fast.NO_GATE
+        interrupted = sim_fast.R_INTERRUPTED
     boot_pacer = Pacer(1.0)  # the boot: real time at most (below)
     sim = core.sim
     t_start = sim.t_us
@@ -440,6 +443,8 @@ def serve_hil(
                         compiled_steps += k
                         t_sent = steady.t_sent
                         if code in steady_on:
+                            if code == interrupted and monotonic() - t_sent >= _SILENT_S:
+                                break  # signals, and no answer for 50 ms: the general loop's, as recv_into's bound
                             continue  # its loose ends folded in (or a signal): check, then on
                         if code != untaken:
                             break  # the slice, the duration, silence, a failed or closed socket
@@ -618,7 +623,7 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
     if args.log:
         from bridge.truthlog import TruthLog
 
-        truth_log = TruthLog(args.log, plant, lambda: core.statistics.autopilot_clock_offset_us, scenario)
+        truth_log = TruthLog(args.log, plant, core.clock_offset_us, scenario)
     try:
         result = serve_hil(core, transport, speed=args.speed, duration_us=duration_us, gate=gate,
                            stop=lambda: stop_flag.is_set() or (stop is not None and stop()),
