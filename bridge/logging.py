@@ -151,6 +151,25 @@ class LogWriter:
         if self._n == self._buf.shape[0]:
             self._write_block()
 
+    @property
+    def buffer(self) -> np.ndarray:
+        """The row buffer (buffer_rows, len(columns)), for a writer that fills row ``n_buffered`` in place
+        (a compiled step) and then calls ``commit_row``."""
+        return self._buf
+
+    @property
+    def n_buffered(self) -> int:
+        """Rows in the buffer, not yet in the file: the next ``write_row`` goes to ``buffer[n_buffered]``."""
+        return self._n
+
+    def commit_row(self) -> None:
+        """``write_row(buffer[n_buffered])``: the row was filled in place."""
+        if self._file is None:
+            raise ValueError(f"LogWriter: commit_row on a closed log ({self.path})")
+        self._n += 1
+        if self._n == self._buf.shape[0]:
+            self._write_block()
+
     def write_rows(self, block: np.ndarray) -> None:
         """Append a block of rows (shape (k, len(columns))) after the buffered ones, straight to the file."""
         if self._file is None:

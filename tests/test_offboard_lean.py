@@ -24,6 +24,7 @@ import numpy as np
 import pytest
 
 from bridge.mavlink import offboard as ofb
+from bridge.mavlink import offboard_kernel as ofk
 from bridge.mavlink import units
 from bridge.mavlink.core import MAVLink_esc_status_message, MavlinkConnection, MavlinkLocalError, crc_x25, mavlink2
 from bridge.scenario import load_scenario
@@ -106,6 +107,14 @@ def test_the_lean_companion_answers_and_logs_exactly_as_the_generic_one(tmp_path
         return k
 
     monkeypatch.setattr(ofb, "_scan_datagram", counted)
+    fused = ofk.fused_step_at
+
+    def counted_fused(*a):  # the fused step (offboard_kernel) frames the datagram itself
+        r = fused(*a)
+        taken[0] += r != 0
+        return r
+
+    monkeypatch.setattr(ofk, "fused_step_at", counted_fused)
     lean, generic = _fly(tmp_path, 4000)
     assert lean.phase == "landing" or lean.done
     st = lean.statistics

@@ -106,6 +106,15 @@ no pymavlink message objects, no per-field Python. ``serve_offboard`` waits in
 it is near: one system call in, one out per step. tests/test_offboard_lean.py
 flies the lean and the generic companion on the same input: the same bytes out,
 the same log.
+
+The fused step (bridge.mavlink.offboard_kernel). Where every step is the same
+(flying with a compiled controller on the actuators interface, the prestream,
+the autopilot's landing), the companion enters it: all of the above is one
+compiled call per datagram, its counters kept in arrays and folded into
+``statistics`` and ``conn`` whenever those are read (or the companion leaves
+it: any datagram it does not take, any timer), and ``serve_offboard`` runs its
+own loop with it. tests/test_offboard_fused.py flies it against the lean
+Python path: the same bytes, the same log, the same counters.
 """
 
 from __future__ import annotations
@@ -569,6 +578,81 @@ def _reference_kernel(reference: Any) -> tuple[np.ndarray | None, Callable | Non
         return None, None
 
 
+_BLAS_ORDER_OK: dict[bytes, bool] = {}  # mixer inverse's bytes -> offboard_kernel.blas_order_matches
+
+
+class _FusedStep:
+    """What the fused flying step (bridge.mavlink.offboard_kernel.fused_step) works on: its state arrays
+    and the companion's (measurement, reference, controller, log buffer), bound once per entry."""
+
+    @classmethod
+    def build(cls, comp: "OffboardCompanion") -> "_FusedStep | None":
+        """For a lean companion whose every steady step the fused kernel covers: the actuators interface on
+        a 4-output mixer, a compiled controller (controllers.compiled) of 4 rotors, the reference on its
+        kernel, an unsigned link, and numpy's BLAS products in the order the kernel computes them."""
+        from controllers.compiled import Compiled
+
+        cfg, ctrl = comp.config, comp.controller
+        if not (comp._lean and comp._filled_step and comp._ref_pack is not None and comp._mix_tab is not None
+                and cfg.interface == "actuators" and comp._rx is not None and comp._conn.signing is None
+                and type(ctrl) is Compiled and ctrl.n == 4 and len(comp._rotor) == 4):
+            return None
+        from controllers.outer_loop_kernel import outer_loop_step
+        from controllers.px4_pid_kernel import px4_pid_step
+
+        from . import offboard_kernel as k
+
+        kind = {outer_loop_step: k.CTRL_OUTER, px4_pid_step: k.CTRL_PX4_PID}.get(ctrl._step)
+        if kind is None:
+            return None
+        inv = comp._mixer._inverse
+        if not (isinstance(inv, np.ndarray) and inv.shape == (4, 4) and inv.dtype == np.float64
+                and inv.flags.c_contiguous):
+            return None
+        key = inv.tobytes()
+        if key not in _BLAS_ORDER_OK:
+            _BLAS_ORDER_OK[key] = k.blas_order_matches(inv)
+        if not _BLAS_ORDER_OK[key]:
+            return None
+        return cls(comp, k, kind, inv)
+
+    def __init__(self, comp: "OffboardCompanion", k: Any, kind: int, inv: np.ndarray) -> None:
+        self.k, self.kind, self.inv = k, kind, inv
+        self.config, self.controller, self.on_step = comp.config, comp.controller, comp.on_step
+        self.I = np.zeros(k.I_SIZE, dtype=np.int64)
+        self.W = np.zeros(k.W_SIZE)
+        self.cnt = np.zeros(len(comp._rx.kinds), dtype=np.int64)  # frames taken per message id
+        self.tx = np.zeros(64, dtype=np.uint8)
+        self.log = None
+        self.logbuf, self.tel_idx = np.zeros((1, 1)), np.zeros(0, dtype=np.intp)
+        on_step = comp.on_step
+        if on_step is not None:
+            if not (type(on_step) is _StepLog and on_step.controller is comp.controller):
+                raise _NotFused
+            self.log = on_step.writer
+            self.logbuf, self.tel_idx = self.log.buffer, on_step.tel_idx
+        self.call: Callable[[bytes, int], int] | None = None
+        self.bind(comp)
+        self.call(b"", 0)  # compile (or load numba's cache of) the kernel now, not at the first flying step
+
+    def bind(self, comp: "OffboardCompanion") -> None:
+        """The kernel with every argument but the datagram (the controller's arrays: reset() packs new ones)."""
+        import functools
+
+        ctrl, rx = comp.controller, comp._rx
+        # fused_step's arguments but the datagram, passed by address (offboard_kernel.fused_step_at): kept here
+        self.arrays = (rx.kinds, rx.extras, rx.maxlens, comp._rx_F, comp._rx_V, comp._rx_T, comp._f4, comp._u4,
+                       self.I, self.W, self.cnt, comp._rotor, comp._M, comp._R, ctrl.P, ctrl.S, ctrl._c, ctrl._tel,
+                       ctrl.cmd.saturated, comp._ref_pack, self.inv, comp._mix_tab, self.tx, self.logbuf,
+                       self.tel_idx)
+        self.table = self.k.address_table(self.arrays)
+        self.call = functools.partial(self.k.fused_step_at, self.table)
+
+
+class _NotFused(Exception):
+    """The companion's configuration is not one the fused step covers."""
+
+
 class OffboardCompanion:
     """Sans-IO companion; see the module docstring."""
 
@@ -588,8 +672,10 @@ class OffboardCompanion:
         self._lean = lean = bool(lean) and JIT_ENABLED
         self.controller, self.reference, self.nominal = controller, reference, nominal
         self.on_step = on_step
-        self.conn = MavlinkConnection(cfg.system_id, cfg.component_id, signing=signing)
-        self.statistics = OffboardStatistics()
+        self._fz: _FusedStep | None = None  # the fused flying step, while the companion is in it
+        self._fused: _FusedStep | None = None
+        self._conn = MavlinkConnection(cfg.system_id, cfg.component_id, signing=signing)
+        self._stats = OffboardStatistics()
         self._out: list[bytes] = []
         self.reports: deque[tuple[int, str]] = deque(maxlen=200)  # (host us, text)
         self.autopilot_text: deque[str] = deque(maxlen=20)  # the autopilot's STATUSTEXTs
@@ -665,6 +751,10 @@ class OffboardCompanion:
         self._reset_flight()
         self._last_odom_t: int | None = None
         self._hb_vehicle_t: int | None = None
+        try:
+            self._fused = _FusedStep.build(self) if lean else None
+        except _NotFused:
+            self._fused = None
 
     # ------------------------------------------------------------------ state
     def _reset_flight(self) -> None:
@@ -704,7 +794,22 @@ class OffboardCompanion:
     @property
     def last_odometry_us(self) -> int | None:
         """Vehicle time of the newest ODOMETRY received (and answered): the companion's progress."""
-        return self._last_odom_t
+        fz = self._fz
+        return int(fz.I[fz.k.I_LAST_ODOM]) if fz is not None else self._last_odom_t
+
+    @property
+    def conn(self) -> MavlinkConnection:
+        """The MAVLink link (its statistics with the fused step's counters folded in)."""
+        if self._fz is not None:
+            self._fused_leave()
+        return self._conn
+
+    @property
+    def statistics(self) -> OffboardStatistics:
+        """The companion's counters (with the fused step's folded in)."""
+        if self._fz is not None:
+            self._fused_leave()
+        return self._stats
 
     @property
     def autopilot_mode(self) -> tuple[int, int]:
@@ -727,6 +832,13 @@ class OffboardCompanion:
         self._send(m.MAVLink_heartbeat_message(kind, m.MAV_AUTOPILOT_INVALID, 0, 0, m.MAV_STATE_ACTIVE, 3))
 
     def get_timer(self) -> int | None:
+        t = self._timer_base()
+        if self._hb_last_us is not None and self.phase not in ("wait_heartbeat", "link_lost", "done", "aborted"):
+            t = min(t, self._hb_last_us + self.config.heartbeat_timeout_us)
+        return t
+
+    def _timer_base(self) -> int:
+        """get_timer but for the link timeout: what only timers and the Python path change."""
         t = self._next_hb_us
         if self._cmd_queue:
             t = min(t, self._cmd_queued_us + self.config.command_flush_us)
@@ -734,11 +846,11 @@ class OffboardCompanion:
             t = min(t, self._next_ts_us)
         for c in self._commands.values():
             t = min(t, c.deadline_us)
-        if self._hb_last_us is not None and self.phase not in ("wait_heartbeat", "link_lost", "done", "aborted"):
-            t = min(t, self._hb_last_us + self.config.heartbeat_timeout_us)
         return t
 
     def handle_timer(self, now_us: int) -> None:
+        if self._fz is not None:
+            self._fused_leave()
         cfg = self.config
         self._now_us = now_us
         if self._cmd_queue and now_us >= self._cmd_queued_us + cfg.command_flush_us:
@@ -773,6 +885,23 @@ class OffboardCompanion:
 
     def receive_data(self, data: bytes, now_us: int) -> None:
         self._now_us = now_us
+        fz = self._fz
+        if fz is not None:
+            # the fused flying step (offboard_kernel): one compiled call, or 0 and the Python path below
+            r = fz.call(data, len(data))
+            if r:
+                self._hb_last_us = now_us
+                if r < 0:
+                    r = -r
+                    fz.log.commit_row()
+                self._out.append(fz.tx[:r].tobytes())
+                return
+            self._fused_leave()
+        self._receive_data(data, now_us)
+        if self._fused is not None and self.phase in ("flying", "prestream", "landing"):
+            self._fused_enter()
+
+    def _receive_data(self, data: bytes, now_us: int) -> None:
         rx = self._rx
         if rx is not None and len(data) >= 12 and data[0] == 0xFD and not self.conn.pending_bytes:
             F = self._rx_F
@@ -826,6 +955,121 @@ class OffboardCompanion:
             _pack_setpoint(tx, rates, 0, 0.0, 0.0, 0.0, 0.0, 0, 1, 191, 1, 1, self._f4, self._u4)
         if self._ref_pack is not None:
             self._ref_sample(self._ref_pack, 0.0, np.zeros(REF_SIZE))
+
+    def _fused_enter(self) -> None:
+        """Enter the fused step (offboard_kernel) if the companion is where it covers every step: flying,
+        or answering with neutral setpoints (the prestream, the autopilot's landing), the state it reads
+        copied into its arrays. Left again (_fused_leave) before anything else reads or changes that
+        state: a datagram it does not take, a timer, the statistics or the link."""
+        fu = self._fused
+        ref, views = self._ref, self._ref_views
+        sp = self._last_setpoint
+        if (fu is None or self._target is None or self._hb_last_us is None or self._hb_vehicle_t is None
+                or self._cmd_queue or self._conn.pending_bytes or self._conn.signing is not None
+                or self.config is not fu.config or self.controller is not fu.controller
+                or self.on_step is not fu.on_step
+                or not (ref.position_m is views[0] and ref.velocity_m_s is views[1]
+                        and ref.acceleration_m_s2 is views[2] and ref.jerk_m_s3 is views[3])
+                or len(sp) != 4 or not all(-1.0 <= x <= 1.0 for x in sp)
+                or (fu.log is not None and fu.log.closed) or self._origin.shape != (3,)):
+            return
+        k, ph = fu.k, self.phase
+        if ph == "flying" and self._t0_us is not None:
+            mode = k.MODE_FLYING
+        elif ph == "prestream" and self._prestream_t0 is not None:
+            mode = k.MODE_PRESTREAM
+        elif (ph == "landing" and not self._land_self and not self._ground_seen
+              and (self._land_accepted or self.autopilot_mode[0] != _PX4_MAIN_OFFBOARD or not self._ap_armed)):
+            mode = k.MODE_LANDING
+        else:
+            return
+        t0 = self._t0_us if mode == k.MODE_FLYING else 0
+        end = self._prestream_t0 + int(self.config.prestream_s * 1e6) if mode == k.MODE_PRESTREAM else 0
+        times = (t0, end, self._hb_vehicle_t, self._last_odom_t, self._last_control_t, self._rotor_t)
+        if any(t is not None and not 0 <= t < 1 << 53 for t in times):
+            return
+        cfg, st, cs, conn = self.config, self._stats, self._conn.statistics, self._conn
+        ctrl = self.controller
+        I, W = fu.I, fu.W
+        I[:] = 0
+        I[k.I_TS], I[k.I_TC] = self._target
+        I[k.I_LAST_SEQ] = conn._last_seq.get(self._target, -1)
+        none = -1
+        I[k.I_LAST_ODOM] = none if self._last_odom_t is None else self._last_odom_t
+        I[k.I_HB_VEH], I[k.I_HB_IV] = self._hb_vehicle_t, cfg.heartbeat_vehicle_interval_us
+        I[k.I_MODE], I[k.I_T0], I[k.I_PRESTREAM_END] = mode, t0, end
+        I[k.I_LAST_CTRL] = none if self._last_control_t is None else self._last_control_t
+        period = cfg.control_period_us
+        I[k.I_PERIOD_MIN] = period - period // 10
+        I[k.I_ROTOR_T] = none if self._rotor_t is None else self._rotor_t
+        I[k.I_LANDED] = none if self._landed_state is None else self._landed_state
+        (I[k.I_ODOM_IN], I[k.I_ODOM_FIRST], I[k.I_ODOM_LAST], I[k.I_ODOM_IVMAX], I[k.I_CTRL_STEPS],
+         I[k.I_SAT_STEPS], I[k.I_UNREPRO], I[k.I_SP_SENT]) = (
+            st.odometry_in, st.odometry_first_us, st.odometry_last_us, st.odometry_interval_max_us,
+            st.control_steps, st.saturated_steps, st.unreproducible, st.setpoints_sent)
+        (I[k.I_FRAMES_IN], I[k.I_BYTES_IN], I[k.I_CAND], I[k.I_CRC_BYTES], I[k.I_DROPS], I[k.I_FRAMES_OUT],
+         I[k.I_BYTES_OUT]) = (cs.frames_in, cs.bytes_in, cs.candidates, cs.crc_bytes, cs.drops, cs.frames_out,
+                              cs.bytes_out)
+        mav = conn.mav
+        I[k.I_SEQ], I[k.I_SYSID], I[k.I_COMPID] = mav.seq, mav.srcSystem, mav.srcComponent
+        if fu.log is not None:
+            I[k.I_LOG_N], I[k.I_LOG_CAP], I[k.I_N_FIXED] = fu.log.n_buffered, len(fu.logbuf), self.on_step.n_fixed
+        I[k.I_USE_ROTOR] = 1 if cfg.use_rotor_speeds else 0
+        I[k.I_CTRL_KIND] = fu.kind
+        iu, iU, _iw, isat = ctrl._at
+        I[k.I_IU], I[k.I_IUU], I[k.I_ISAT] = iu, iU, isat
+        W[:] = 0.0
+        W[k.W_ORIGIN:k.W_ORIGIN + 3] = self._origin
+        W[k.W_ROTOR_AGE] = cfg.rotor_speed_max_age_s * 1e6
+        W[k.W_DURATION] = cfg.duration_s
+        W[k.W_THR_F] = float(self._mixer.thrust_model_factor)
+        W[k.W_SP:k.W_SP + 4] = sp
+        self._fz_ctrl_steps = st.control_steps
+        a = fu.arrays
+        if a[11] is not self._rotor or a[14] is not ctrl.P or a[15] is not ctrl.S:
+            fu.bind(self)  # a new flight: reset() packed new controller state, and new rotor speeds
+        self._fz = fu
+
+    def _fused_leave(self) -> None:
+        """Fold the fused steps' counters and state back into the companion, its statistics and its link."""
+        fu = self._fz
+        self._fz = None
+        k = fu.k
+        L = fu.I.tolist()
+        if L[k.I_STEPS] == 0:
+            return
+        st, conn = self._stats, self._conn
+        cs = conn.statistics
+        (st.odometry_in, st.odometry_first_us, st.odometry_last_us, st.odometry_interval_max_us, st.control_steps,
+         st.saturated_steps, st.unreproducible, st.setpoints_sent) = (
+            L[k.I_ODOM_IN], L[k.I_ODOM_FIRST], L[k.I_ODOM_LAST], L[k.I_ODOM_IVMAX], L[k.I_CTRL_STEPS],
+            L[k.I_SAT_STEPS], L[k.I_UNREPRO], L[k.I_SP_SENT])
+        (cs.frames_in, cs.bytes_in, cs.candidates, cs.crc_bytes, cs.drops, cs.frames_out, cs.bytes_out) = (
+            L[k.I_FRAMES_IN], L[k.I_BYTES_IN], L[k.I_CAND], L[k.I_CRC_BYTES], L[k.I_DROPS], L[k.I_FRAMES_OUT],
+            L[k.I_BYTES_OUT])
+        mi, names, cnt = cs.messages_in, self._rx.names, fu.cnt
+        for i in np.flatnonzero(cnt).tolist():
+            mi[names[i]] = mi.get(names[i], 0) + int(cnt[i])
+        cnt[:] = 0
+        if L[k.I_SP_COUNT]:
+            mo, name = cs.messages_out, _SET_ACTUATOR_CONTROL_TARGET.msgname
+            mo[name] = mo.get(name, 0) + L[k.I_SP_COUNT]
+        conn._last_seq[self._target] = L[k.I_LAST_SEQ]
+        conn.mav.seq = L[k.I_SEQ]
+        self._last_odom_t = L[k.I_LAST_ODOM]
+        self._last_control_t = None if L[k.I_LAST_CTRL] < 0 else L[k.I_LAST_CTRL]
+        self._rotor_t = None if L[k.I_ROTOR_T] < 0 else L[k.I_ROTOR_T]
+        self._landed_state = None if L[k.I_LANDED] < 0 else L[k.I_LANDED]
+        W = fu.W
+        self._last_setpoint = tuple(W[k.W_SP:k.W_SP + 4].tolist())
+        self._q[:] = W[k.W_Q:k.W_Q + 4]
+        mm, M = self._meas, self._M
+        mm.rotor_speed_rad_s = M[M_ROTOR:M_ROTOR + len(self._rotor)].copy() if L[k.I_HAS_ROTOR_MEAS] else None
+        mm.landed = bool(L[k.I_LANDED_MEAS])
+        if L[k.I_CTRL_STEPS] != self._fz_ctrl_steps:
+            self._last_cmd = self.controller.cmd
+            ref = self._ref
+            ref.yaw_rad, ref.yaw_rate_rad_s, ref.yaw_acceleration_rad_s2 = self._R[R_YAW:R_YAW_ACC + 1].tolist()
 
     # ------------------------------------------------------------------ commands
     def _send_command(self, command: int, params: tuple[float, ...], confirmation: int = 0,
@@ -1496,6 +1740,9 @@ def serve_offboard(core: OffboardCompanion, listen: tuple[str, int], *, stop: Ca
             if t_end is not None and time.monotonic() > t_end:
                 say("timeout")
                 break
+            if core._fz is not None and peer is not None and gate_sock is None and rx._blocking:
+                _serve_fused(core, rx, peer, stop, t_end)
+                continue
             timer = core.get_timer()
             n = monotonic_ns() // 1000
             # one datagram, waiting at most until the next timer (50 ms at most: stop() is looked at)
@@ -1513,8 +1760,8 @@ def serve_offboard(core: OffboardCompanion, listen: tuple[str, int], *, stop: Ca
                     if peer is not None:  # nothing is answered before an autopilot is found
                         if out:
                             send(out, peer)
-                        answered = core.last_odometry_us
-                        if gate_sock is not None and answered is not None and answered != gate_sent:
+                        answered = core.last_odometry_us if gate_sock is not None else None
+                        if answered is not None and answered != gate_sent:
                             gate_sent = answered
                             try:
                                 gate_sock.sendto(int(answered).to_bytes(8, "little", signed=True), gate)
@@ -1545,6 +1792,74 @@ def serve_offboard(core: OffboardCompanion, listen: tuple[str, int], *, stop: Ca
         if gate_sock is not None:
             gate_sock.close()
     return core.phase
+
+
+def _serve_fused(core: OffboardCompanion, rx: "_Receiver", peer: tuple[str, int], stop: Callable[[], bool],
+                 t_end: float | None) -> None:
+    """serve_offboard's loop while the companion is in its fused step (OffboardCompanion._fused_enter):
+    the same waits, datagrams and timers, without the general loop's calls per datagram (the fused step
+    inline, its setpoint sent as is; stop() and the timeout looked at every 32 datagrams or wait). Returns
+    once the companion has left the fused step, a timer has fired, or on a wait without a datagram."""
+    fz = core._fz
+    sock, poll = rx.sock, rx._poll.poll
+    recvfrom, sendto = sock.recvfrom, sock.sendto
+    call, tx, log = fz.call, fz.tx, fz.log
+    base = core._timer_base()  # the link timeout apart, the next timer changes only outside the fused step
+    link_us = core.config.heartbeat_timeout_us
+    monotonic_ns = time.monotonic_ns
+    k = 0
+    while core._fz is fz:
+        k += 1
+        if not k & 31 and (stop() or (t_end is not None and time.monotonic() > t_end)):
+            return
+        timer = base if base < core._hb_last_us + link_us else core._hb_last_us + link_us
+        wait_us = min(_MAX_WAIT_US, timer - monotonic_ns() // 1000)
+        try:  # _Receiver.recv
+            if wait_us >= _LONG_WAIT_US:
+                data, addr = recvfrom(65536)
+            else:
+                if wait_us > 0 and not poll((wait_us + 999) // 1000):
+                    data = None
+                else:
+                    data, addr = recvfrom(65536, _DONTWAIT)
+        except OSError:  # BlockingIOError, InterruptedError, TimeoutError: no datagram
+            data = None
+        general = True
+        if data is None:
+            pass
+        elif addr != peer:
+            core.statistics.foreign_datagrams += 1  # not our autopilot: neither read nor answered
+        else:
+            now = monotonic_ns() // 1000
+            r = call(data, len(data))
+            if r:  # OffboardCompanion.receive_data's fused branch
+                general = False
+                core._hb_last_us = now
+                if r < 0:
+                    r = -r
+                    log.commit_row()
+                try:
+                    sendto(tx[:r].tobytes(), _DONTWAIT, peer)
+                except OSError:
+                    pass
+            else:
+                core._fused_leave()
+                core.receive_data(data, now)  # the Python path
+                out = core.data_to_send()
+                if out:
+                    rx.send(out, peer)
+        # the timers, once the one known before the datagram is due (as serve_offboard)
+        if monotonic_ns() // 1000 >= timer:
+            n = monotonic_ns() // 1000
+            timer = core.get_timer()
+            if timer is not None and n >= timer:
+                core.handle_timer(n)
+            out = core.data_to_send()
+            if out:
+                rx.send(out, peer)
+            return
+        if general:
+            return  # no datagram, a foreign one, or the Python path's: the general loop from here
 
 
 _MAX_WAIT_US = 50_000
