@@ -179,7 +179,8 @@ def test_px4s_own_takeoff_on_quadlinks_simulator_climbs_to_2_5_m_and_holds(tmp_p
             sim.wait(10)
         except subprocess.TimeoutExpired:
             sim.kill()
-    assert len(z) > 400, f"PX4 did not take off (phase {phase}); {px4.console_text()[-1500:]}"
+    assert len(z) > 400, (f"PX4 did not take off (phase {phase}); simulator: "
+                          f"{(tmp_path / 'sim.out').read_text()[-600:]}\nPX4: {px4.console_text()[-1500:]}")
     hold = z[-100:]
     tr = read_log(truth)
     k = int(np.searchsorted(tr["time_usec"], t_last_us))
