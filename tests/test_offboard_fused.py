@@ -141,3 +141,68 @@ def test_a_companion_the_fused_step_does_not_cover_keeps_the_python_path(tmp_pat
     generic = ofb.OffboardCompanion(ofb.OffboardConfig(control_rate_hz=1000.0), comp.controller, comp.reference,
                                     sc.vehicle, 0, None, lean=False)
     assert generic._fused is None
+
+
+def test_odometry_between_control_ticks_and_zero_twists_are_taken_as_the_python_path_takes_them(tmp_path):
+    """Two cases a run at the control rate does not meet: an ODOMETRY half a control period after the last
+    tick (the Python path echoes the setpoint and still samples the reference), and a vehicle at rest (a
+    zero twist, signs of zero included, at many attitudes: BLAS's products are +0.0 there). Same answers,
+    the same state bit for bit (signs of zero included), the same log bytes."""
+    import copy
+
+    from pymavlink.dialects.v20 import common as m
+
+    sc, step, hil, ap = simulator_and_autopilot(SCENARIO, ["duration_s=3.0"])
+    fast, close_a = _companion(sc, tmp_path / "fused.f64", True)
+    slow, close_b = _companion(sc, tmp_path / "python.f64", False)
+    hil.on_connect()
+    ap.hil_connected(0)
+    now, last = 0, None
+    for _ in range(2500):
+        now += step
+        _, o = lockstep_turn(hil, ap, now)
+        for _ in range(3):
+            if not o:
+                break
+            last = o
+            fast.receive_data(o, now)
+            slow.receive_data(o, now)
+            out = fast.data_to_send()
+            assert out == slow.data_to_send()
+            ap.receive_mavlink(out, now, 0)
+            o = ap.data_to_send(0)
+        fire_due_timers((ap, fast, slow), now)
+    assert fast._fz is not None and fast.phase == "flying"  # flying on the fused step
+    parser = m.MAVLink(None)
+    odo = next(x for x in parser.parse_buffer(last) if x.get_type() == "ODOMETRY")
+    tx = m.MAVLink(None, srcSystem=odo.get_srcSystem(), srcComponent=odo.get_srcComponent())
+    tx.seq = (odo.get_seq() + 1) & 0xFF
+    t_us = [odo.time_usec]
+    rng = np.random.default_rng(5)
+
+    def turn(dt_us: int, **fields) -> None:
+        msg = copy.copy(odo)
+        t_us[0] += dt_us
+        msg.time_usec = t_us[0]
+        for k, v in fields.items():
+            setattr(msg, k, v)
+        data = msg.pack(tx)
+        tx.seq = (tx.seq + 1) & 0xFF
+        fast.receive_data(data, now + t_us[0])
+        slow.receive_data(data, now + t_us[0])
+        assert fast.data_to_send() == slow.data_to_send()
+        for x, y in ((fast._M, slow._M), (fast._R, slow._R)):
+            assert x.tobytes() == y.tobytes()  # (bits: -0.0 is not +0.0)
+
+    turn(4000)
+    turn(fast.config.control_period_us // 2)  # between two control ticks
+    turn(fast.config.control_period_us // 2)
+    for k in range(48):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        signs = [(-0.0 if (k >> b) & 1 else 0.0) for b in range(3)]
+        turn(4000, q=[float(np.float32(c)) for c in q], vx=signs[0], vy=signs[1], vz=signs[2])
+    _same_state(fast, slow)
+    close_a()
+    close_b()
+    assert (tmp_path / "fused.f64").read_bytes() == (tmp_path / "python.f64").read_bytes()

@@ -891,10 +891,16 @@ class OffboardCompanion:
             r = fz.call(data, len(data))
             if r:
                 self._hb_last_us = now_us
-                if r < 0:
+                logged = r < 0
+                if logged:
                     r = -r
-                    fz.log.commit_row()
-                self._out.append(fz.tx[:r].tobytes())
+                self._out.append(fz.tx[:r].tobytes())  # the setpoint first, as the Python path queues it
+                if logged:
+                    try:
+                        fz.log.commit_row()
+                    except BaseException:  # (a full disk, a closed log): the kernel's row count is not the log's
+                        self._fused_leave()
+                        raise
                 return
             self._fused_leave()
         self._receive_data(data, now_us)
@@ -971,8 +977,9 @@ class OffboardCompanion:
                 or not (ref.position_m is views[0] and ref.velocity_m_s is views[1]
                         and ref.acceleration_m_s2 is views[2] and ref.jerk_m_s3 is views[3])
                 or len(sp) != 4 or not all(-1.0 <= x <= 1.0 for x in sp)
-                or (fu.log is not None and fu.log.closed) or self._origin.shape != (3,)):
-            return
+                or (fu.log is not None and (fu.log.closed or not 0 <= fu.log.n_buffered < len(fu.logbuf)))
+                or self._origin.shape != (3,)):
+            return  # (the kernel fills row n_buffered of the log's buffer: it must be one)
         k, ph = fu.k, self.phase
         if ph == "flying" and self._t0_us is not None:
             mode = k.MODE_FLYING
@@ -1835,13 +1842,19 @@ def _serve_fused(core: OffboardCompanion, rx: "_Receiver", peer: tuple[str, int]
             if r:  # OffboardCompanion.receive_data's fused branch
                 general = False
                 core._hb_last_us = now
-                if r < 0:
+                logged = r < 0
+                if logged:
                     r = -r
-                    log.commit_row()
                 try:
                     sendto(tx[:r].tobytes(), _DONTWAIT, peer)
                 except OSError:
                     pass
+                if logged:
+                    try:
+                        log.commit_row()
+                    except BaseException:  # (a full disk, a closed log): the kernel's row count is not the log's
+                        core._fused_leave()
+                        raise
             else:
                 core._fused_leave()
                 core.receive_data(data, now)  # the Python path

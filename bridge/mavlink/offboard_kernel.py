@@ -116,14 +116,15 @@ def dot4_blas(a):
 @kernel
 def gemv3_blas(r0, r1, r2, x0, x1, x2):
     """One row of numpy's (3, 3) @ (3,) (OpenBLAS dgemv_t's 3-element tail)."""
-    return _fma(r2, x2, _fma(r0, x0, r1 * x1))
+    # + 0.0: BLAS adds the sum to a zeroed output, so an all-zero row of products is +0.0, never -0.0
+    return _fma(r2, x2, _fma(r0, x0, r1 * x1)) + 0.0
 
 
 @kernel
 def gemv4_blas(A, x, out):
     """numpy's ``A @ x`` for (4, 4) @ (4,) into out (OpenBLAS dgemv_t's 4-lane kernel: products, pairwise sum)."""
     for i in range(4):
-        out[i] = (A[i, 0] * x[0] + A[i, 2] * x[2]) + (A[i, 1] * x[1] + A[i, 3] * x[3])
+        out[i] = ((A[i, 0] * x[0] + A[i, 2] * x[2]) + (A[i, 1] * x[1] + A[i, 3] * x[3])) + 0.0  # (gemv3_blas)
 
 
 @kernel
@@ -133,8 +134,9 @@ def _gemv3_all(R, v, out):
 
 
 def blas_order_matches(inverse: np.ndarray, cases: int = 3000, seed: int = 0) -> bool:
-    """Do the kernels above give numpy's products bit for bit here (random quaternions, rotations, twists,
-    relative thrusts through ``inverse``)? Different orders differ in about half of such cases."""
+    """Do the kernels above give numpy's products bit for bit here (signs of zero included), on random
+    quaternions, rotations, twists and relative thrusts through ``inverse``, and on zero, signed-zero and
+    subnormal ones? Different orders differ in about half of the random cases."""
     if not JIT_ENABLED:
         return False
     rng = np.random.default_rng(seed)
@@ -144,25 +146,31 @@ def blas_order_matches(inverse: np.ndarray, cases: int = 3000, seed: int = 0) ->
     q, R, v, o1, o2 = np.zeros(4), np.zeros((3, 3)), np.zeros(3), np.zeros(3), np.zeros(3)
     x, y1, y2 = np.zeros(4), np.zeros(4), np.zeros(4)
     A = np.zeros((4, 4))
-    for k in range(cases):
-        q[:] = rng.normal(0.0, 1.0, 4) * 10.0 ** rng.uniform(-1, 0.3)
-        if q.dot(q) != dot4_blas(q):
+
+    def same(a: np.ndarray, b: np.ndarray) -> bool:
+        return bool(np.array_equal(a.view(np.uint64), b.view(np.uint64)))  # -0.0 is not +0.0 here
+
+    specials = [0.0, -0.0, 5e-324, -5e-324, 1e-310] * 8  # each with several random rotations and signs
+    for k in range(cases + len(specials)):
+        tiny = specials[k] if k < len(specials) else None  # first the special values, then random ones
+        q[:] = rng.normal(0.0, 1.0, 4) * 10.0 ** rng.uniform(-1, 0.3) if tiny is None else tiny
+        if not same(np.array([q.dot(q)]), np.array([dot4_blas(q)])):
             return False
         R[:] = rng.normal(0.0, 1.0, (3, 3))
-        v[:] = rng.normal(0.0, 1.0, 3) * 10.0 ** rng.uniform(-3, 2)
+        v[:] = rng.normal(0.0, 1.0, 3) * 10.0 ** rng.uniform(-3, 2) if tiny is None else [tiny, -tiny, tiny]
         np.matmul(R, v, out=o1)
         _gemv3_all(R, v, o2)
-        if not np.array_equal(o1, o2):
+        if not same(o1, o2):
             return False
-        x[:] = rng.uniform(-0.2, 1.2, 4)
+        x[:] = rng.uniform(-0.2, 1.2, 4) if tiny is None else [tiny, -tiny, -tiny, tiny]
         np.matmul(inv, x, out=y1)
         gemv4_blas(inv, x, y2)
-        if not np.array_equal(y1, y2):
+        if not same(y1, y2):
             return False
         A[:] = rng.normal(0.0, 1.0, (4, 4))
         np.matmul(A, x, out=y1)
         gemv4_blas(A, x, y2)
-        if not np.array_equal(y1, y2):
+        if not same(y1, y2):
             return False
     return True
 
@@ -276,7 +284,9 @@ def fused_step(kinds, extras, maxlens, F, V, T, f4, u4, I, W, cnt, rotor, M, Rf,
         for c in range(4):
             sp[c] = 0.0  # _send_neutral
     elif lc >= 0 and t - lc < I[I_PERIOD_MIN]:
-        pass  # between control ticks: the last setpoint again (the lockstep echo)
+        # between control ticks: the last setpoint again (the lockstep echo); the reference is sampled all
+        # the same, as _control samples it for every ODOMETRY
+        reference_sample(refp, t_ref, Rf)
     else:
         # _control -> _sample_reference, _controller_step, _step_controller
         I[I_LAST_CTRL] = t
