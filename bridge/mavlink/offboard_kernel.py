@@ -34,6 +34,7 @@ from controllers.kernel_layout import M_HAS_ROTOR, M_LANDED, M_ROTOR
 from controllers.outer_loop_kernel import outer_loop_step
 from controllers.px4_pid_kernel import px4_pid_step
 from controllers.reference_kernel import reference_sample
+from sim.exact_math import fma as _fma  # a * b + c rounded once: the instruction OpenBLAS's kernels use
 from sim.jit import JIT_ENABLED, kernel, refresh_cache_on_change
 
 from .offboard import (m, _K_ESC, _K_EXT_STATE, _K_ODOMETRY, _V_CHILD, _V_ESC_INDEX, _V_FINITE, _actuator_setpoint,
@@ -53,18 +54,6 @@ if JIT_ENABLED:
     from numba.extending import intrinsic
 
     @intrinsic
-    def _fma(typingctx, a, b, c):
-        """a * b + c rounded once (LLVM's fma: the instruction OpenBLAS's kernels use)."""
-        sig = types.float64(types.float64, types.float64, types.float64)
-
-        def codegen(context, builder, signature, args):
-            d = ir.DoubleType()
-            fn = builder.module.declare_intrinsic("llvm.fma", [d], ir.FunctionType(d, [d, d, d]))
-            return builder.call(fn, args)
-
-        return sig, codegen
-
-    @intrinsic
     def _voidptr(typingctx, addr):
         """The address ``addr`` (int64) as a void pointer, for numba.carray."""
         sig = types.voidptr(types.int64)
@@ -76,9 +65,6 @@ if JIT_ENABLED:
 
     from numba import carray as _carray
 else:  # pragma: no cover - the fused step needs numba; this keeps the module importable
-    def _fma(a, b, c):
-        raise NotImplementedError("the fused step needs numba")
-
     def _voidptr(addr):
         raise NotImplementedError("the fused step needs numba")
 
