@@ -35,6 +35,7 @@ from sim.params import VehicleParams
 from sim.sensors import SensorConfig, SensorSuite
 from sim.simulator import Simulator
 from sim.wind import AeroParams, NoWind
+from _hil_peer import LockstepPeer
 
 TIMEOUT_S = 10.0
 
@@ -383,57 +384,17 @@ def test_sigint_shuts_the_server_down_cleanly() -> None:
 
 
 # ----------------------------------------------------------------------------- the steady lockstep's fast path
-class RawLockstepClient:
-    """A PX4-like client on a raw socket: heartbeat, then one HIL_ACTUATOR_CONTROLS per HIL_SENSOR (a fixed
-    thrust pattern of the step number, so two runs answer alike); every byte received is kept."""
+class RawLockstepClient(LockstepPeer):
+    """tests/_hil_peer.LockstepPeer answering a fixed thrust pattern of the step number, armed."""
 
-    def __init__(self, port: int) -> None:
-        self.sock = socket.create_connection(("127.0.0.1", port), timeout=TIMEOUT_S)
-        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        self.conn = MavlinkConnection(1, 1)
-        self.received = bytearray()
-        self.times: list[int] = []
-        self.other: list = []
-        self.sock.sendall(self.conn.send(self.conn.mav.heartbeat_encode(2, 12, 0, 0, 3)))
-
-    def answer(self, msg) -> bytes:
-        k = len(self.times)
+    def answer(self, k: int, t_us: int) -> bytes:
         u = [0.5 + 0.01 * ((k + j) % 7) for j in range(4)] + [0.0] * 12
-        return self.conn.send(mavlink2.MAVLink_hil_actuator_controls_message(msg.time_usec, u, 129, 1))
+        return self.conn.send(mavlink2.MAVLink_hil_actuator_controls_message(t_us, u, 129, 1))
 
     def run(self, steps: int, extra: dict[int, bytes] | None = None) -> None:
         """Answer ``steps`` HIL_SENSOR; ``extra[k]`` goes out (alone) before the k-th answer."""
-        deadline = time.monotonic() + TIMEOUT_S
-        while len(self.times) < steps:
-            assert time.monotonic() < deadline, f"no HIL_SENSOR after {len(self.times)} steps"
-            data = self.sock.recv(65536)
-            assert data, "the server closed the connection"
-            self.received += data
-            self.conn.receive_data(data)
-            for msg in self.conn.events():
-                if msg.get_type() != "HIL_SENSOR":
-                    self.other.append(msg)
-                    continue
-                if extra and len(self.times) in extra:
-                    self.sock.sendall(extra[len(self.times)])
-                    time.sleep(0.002)  # a segment of its own
-                self.sock.sendall(self.answer(msg))
-                self.times.append(msg.time_usec)
-
-    def settle(self) -> None:
-        """Read up to the next HIL_SENSOR without answering it: the server then waits for its answer."""
-        deadline = time.monotonic() + TIMEOUT_S
-        while True:
-            assert time.monotonic() < deadline, "no HIL_SENSOR"
-            data = self.sock.recv(65536)
-            assert data, "the server closed the connection"
-            self.received += data
-            self.conn.receive_data(data)
-            if any(m.get_type() == "HIL_SENSOR" for m in self.conn.events()):
-                return
-
-    def close(self) -> None:
-        self.sock.close()
+        self.extra = {k: [b] for k, b in (extra or {}).items()}
+        super().run(steps)
 
 
 def _compiled_server(speed: float) -> Server:
@@ -496,7 +457,7 @@ def test_hostile_bytes_in_the_steady_lockstep_are_dropped_counted_and_the_run_go
     bad frame are dropped and counted, the command is acknowledged, and every step is still one answer."""
     s = _compiled_server(0.0)
     c = RawLockstepClient(s.transport.port)
-    bad = bytearray(c.answer(mavlink2.MAVLink_hil_sensor_message(0, *([0.0] * 13), 0, 0)))
+    bad = bytearray(c.answer(0, 0))
     bad[20] ^= 0x10
     cmd = c.conn.send(c.conn.mav.command_long_encode(1, 51, 511, 0, 331, 8000, 0, 0, 0, 0, 0))
     try:

@@ -27,65 +27,30 @@ from bridge.mavlink.sim_server import FirstThrustClock, TakeoffClockWind, _build
 from bridge.mavlink.transport import TcpServer
 from bridge.scenario import load_scenario
 from sim.jit import JIT_ENABLED
+from _hil_peer import LockstepPeer
 
 REPO = Path(__file__).resolve().parents[1]
 TIMEOUT_S = 10.0
 STEPS = 600
 
 
-class ScriptedAutopilot:
-    """Heartbeat, then one HIL_ACTUATOR_CONTROLS per HIL_SENSOR as a fixed function of the step number (so two
-    runs answer alike), with ``extra[k]`` (alone, in a segment of its own) before the k-th answer."""
+class ScriptedAutopilot(LockstepPeer):
+    """tests/_hil_peer.LockstepPeer disarmed, then armed at idle, then flying; NaN and out-of-range controls,
+    a second sender and five lost frames on the way."""
 
     def __init__(self, port: int, extra: dict[int, list[bytes]]) -> None:
-        self.sock = socket.create_connection(("127.0.0.1", port), timeout=TIMEOUT_S)
-        self.sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        self.conn = MavlinkConnection(1, 1)
-        self.other = MavlinkConnection(7, 3)  # a second sender on the same link
-        self.extra = extra
-        self.received = bytearray()
-        self.times: list[int] = []
-        self.sock.sendall(self.conn.send(self.conn.mav.heartbeat_encode(2, 12, 0, 0, 3)))
+        super().__init__(port, extra)
+        self.other_sender = MavlinkConnection(7, 3)  # a second sender on the same link
 
     def answer(self, k: int, t_us: int) -> bytes:
         armed = not (k < 40 or 420 <= k < 430)
         u = [0.55 + 0.01 * ((k + j) % 5) if k >= 60 else 0.0 for j in range(4)] + [0.0] * 12  # armed idle first
         if k == 150:
             u[1], u[2], u[3] = math.nan, 1.5, -0.2  # counted: one NaN, two clamped
-        sender = self.other if k == 350 else self.conn
+        sender = self.other_sender if k == 350 else self.conn
         if k == 450:
             self.conn.mav.seq = (self.conn.mav.seq + 5) & 0xFF  # five frames lost on the way (counted)
         return sender.send(mavlink2.MAVLink_hil_actuator_controls_message(t_us, u, 129 if armed else 1, 1))
-
-    def run(self, steps: int) -> None:
-        deadline = time.monotonic() + TIMEOUT_S
-        while len(self.times) < steps:
-            assert time.monotonic() < deadline, f"no HIL_SENSOR after {len(self.times)} steps"
-            data = self.sock.recv(65536)
-            assert data, "the server closed the connection"
-            self.received += data
-            self.conn.receive_data(data)
-            for msg in self.conn.events():
-                if msg.get_type() != "HIL_SENSOR":
-                    continue
-                k = len(self.times)
-                for b in self.extra.get(k, []):
-                    self.sock.sendall(b)
-                    time.sleep(0.002)
-                self.sock.sendall(self.answer(k, msg.time_usec))
-                self.times.append(msg.time_usec)
-
-    def settle(self) -> None:
-        """Read up to the next HIL_SENSOR without answering: the server then waits for its answer."""
-        deadline = time.monotonic() + TIMEOUT_S
-        while True:
-            assert time.monotonic() < deadline, "no HIL_SENSOR"
-            data = self.sock.recv(65536)
-            assert data, "the server closed the connection"
-            self.received += data
-            self.conn.receive_data(data)
-            if any(m.get_type() == "HIL_SENSOR" for m in self.conn.events()):
-                return
 
 
 def _serve(tmp_path: Path, name: str, compiled: bool, gate=None):
