@@ -896,11 +896,7 @@ class OffboardCompanion:
                     r = -r
                 self._out.append(fz.tx[:r].tobytes())  # the setpoint first, as the Python path queues it
                 if logged:
-                    try:
-                        fz.log.commit_row()
-                    except BaseException:  # (a full disk, a closed log): the kernel's row count is not the log's
-                        self._fused_leave()
-                        raise
+                    self._fused_commit_row()
                 return
             self._fused_leave()
         self._receive_data(data, now_us)
@@ -1036,6 +1032,16 @@ class OffboardCompanion:
         if a[11] is not self._rotor or a[14] is not ctrl.P or a[15] is not ctrl.S:
             fu.bind(self)  # a new flight: reset() packed new controller state, and new rotor speeds
         self._fz = fu
+
+    def _fused_commit_row(self) -> None:
+        """The log row the fused step filled, into the log (after its setpoint went out, as the Python path
+        orders them); a failed commit (a full disk, a closed log) leaves the fused step, whose row count is
+        then not the log's."""
+        try:
+            self._fz.log.commit_row()
+        except BaseException:
+            self._fused_leave()
+            raise
 
     def _fused_leave(self) -> None:
         """Fold the fused steps' counters and state back into the companion, its statistics and its link."""
@@ -1810,7 +1816,7 @@ def _serve_fused(core: OffboardCompanion, rx: "_Receiver", peer: tuple[str, int]
     fz = core._fz
     sock, poll = rx.sock, rx._poll.poll
     recvfrom, sendto = sock.recvfrom, sock.sendto
-    call, tx, log = fz.call, fz.tx, fz.log
+    call, tx = fz.call, fz.tx
     base = core._timer_base()  # the link timeout apart, the next timer changes only outside the fused step
     link_us = core.config.heartbeat_timeout_us
     monotonic_ns = time.monotonic_ns
@@ -1850,11 +1856,7 @@ def _serve_fused(core: OffboardCompanion, rx: "_Receiver", peer: tuple[str, int]
                 except OSError:
                     pass
                 if logged:
-                    try:
-                        log.commit_row()
-                    except BaseException:  # (a full disk, a closed log): the kernel's row count is not the log's
-                        core._fused_leave()
-                        raise
+                    core._fused_commit_row()
             else:
                 core._fused_leave()
                 core.receive_data(data, now)  # the Python path
