@@ -41,6 +41,36 @@ def _companion(sc, log_path, fused: bool):
     return comp, close
 
 
+def _fly_both(hil, ap, fast, slow, step: int, steps: int, check_every: int = 0) -> tuple[int, bytes | None]:
+    """Fly the mock autopilot's datagrams to both companions in lockstep (the fast one's answers drive it),
+    ``steps`` HIL steps or until the flight is done; every answer must be the same, and every
+    ``check_every`` steps the state read in mid-flight (the fused counters folded in). (host time, the
+    last datagram the companions got)."""
+    hil.on_connect()
+    ap.hil_connected(0)
+    now, last = 0, None
+    for k in range(steps):
+        now += step
+        _, o = lockstep_turn(hil, ap, now)
+        for _ in range(3):
+            if not o:
+                break
+            last = o
+            fast.receive_data(o, now)
+            slow.receive_data(o, now)
+            out = fast.data_to_send()
+            assert out == slow.data_to_send(), f"step {k}: the answers differ"
+            ap.receive_mavlink(out, now, 0)
+            o = ap.data_to_send(0)
+        if check_every and k % check_every == 0:
+            _same_state(fast, slow)
+        fire_due_timers((ap, fast, slow), now)
+        assert fast.data_to_send() == slow.data_to_send()
+        if fast.done:
+            break
+    return now, last
+
+
 def _same_state(a: ofb.OffboardCompanion, b: ofb.OffboardCompanion) -> None:
     assert a.conn.statistics.as_dict() == b.conn.statistics.as_dict()
     sa, sb = a.statistics.as_dict(), b.statistics.as_dict()
@@ -81,27 +111,7 @@ def test_the_fused_step_answers_logs_and_counts_as_the_python_path(tmp_path, mon
     fast, close_a = _companion(sc, tmp_path / "fused.f64", True)
     slow, close_b = _companion(sc, tmp_path / "python.f64", False)
     assert fast._fused is not None  # the kernels cover this companion (and numpy's BLAS order holds here)
-    hil.on_connect()
-    ap.hil_connected(0)
-    now = 0
-    for k in range(6000):
-        now += step
-        _, o = lockstep_turn(hil, ap, now)
-        for _ in range(3):
-            if not o:
-                break
-            fast.receive_data(o, now)
-            slow.receive_data(o, now)
-            out = fast.data_to_send()
-            assert out == slow.data_to_send(), f"step {k}: the answers differ"
-            ap.receive_mavlink(out, now, 0)
-            o = ap.data_to_send(0)
-        if k % 397 == 0:
-            _same_state(fast, slow)  # read in mid-flight: the fused counters folded in
-        fire_due_timers((ap, fast, slow), now)
-        assert fast.data_to_send() == slow.data_to_send()
-        if fast.done:
-            break
+    _fly_both(hil, ap, fast, slow, step, 6000, check_every=397)
     close_a()
     close_b()
     assert fast.phase == "done"
@@ -155,23 +165,7 @@ def test_odometry_between_control_ticks_and_zero_twists_are_taken_as_the_python_
     sc, step, hil, ap = simulator_and_autopilot(SCENARIO, ["duration_s=3.0"])
     fast, close_a = _companion(sc, tmp_path / "fused.f64", True)
     slow, close_b = _companion(sc, tmp_path / "python.f64", False)
-    hil.on_connect()
-    ap.hil_connected(0)
-    now, last = 0, None
-    for _ in range(2500):
-        now += step
-        _, o = lockstep_turn(hil, ap, now)
-        for _ in range(3):
-            if not o:
-                break
-            last = o
-            fast.receive_data(o, now)
-            slow.receive_data(o, now)
-            out = fast.data_to_send()
-            assert out == slow.data_to_send()
-            ap.receive_mavlink(out, now, 0)
-            o = ap.data_to_send(0)
-        fire_due_timers((ap, fast, slow), now)
+    now, last = _fly_both(hil, ap, fast, slow, step, 2500)
     assert fast._fz is not None and fast.phase == "flying"  # flying on the fused step
     parser = m.MAVLink(None)
     odo = next(x for x in parser.parse_buffer(last) if x.get_type() == "ODOMETRY")
