@@ -157,7 +157,12 @@ def test_px4s_own_takeoff_on_quadlinks_simulator_climbs_to_2_5_m_and_holds(tmp_p
                 continue
             if msg.get_type() == "HEARTBEAT" and msg.get_srcComponent() == 1:
                 armed = bool(msg.base_mode & 128)
-                if phase == "wait":
+                # PX4 boots in a manual mode, where arming needs manual control ("Arming denied! manual
+                # control lost", seen once from v1.13): arm in Hold (AUTO.LOITER), as a headless GCS does
+                in_hold = ((msg.custom_mode >> 16) & 0xFF, (msg.custom_mode >> 24) & 0xFF) == (4, 3)
+                if phase == "wait" and not in_hold:
+                    gcs.mav.command_long_send(px4.ports.system_id, 1, 176, 0, 1, 4, 3, 0, 0, 0, 0)  # DO_SET_MODE
+                elif phase == "wait":
                     gcs.mav.command_long_send(px4.ports.system_id, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)
                     phase = "arming"
                 elif phase == "arming" and armed:
