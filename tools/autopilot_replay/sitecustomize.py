@@ -61,6 +61,12 @@ def _install() -> None:
                 fn = getattr(obj, parts[-1])
                 setattr(obj, parts[-1], lp(fn))
         calls = [(getattr(core, n), args, r, n in outputs) for n, args, r in log]
+        prof = None
+        if os.environ.get("QUADLINK_AP_CPROFILE"):  # cProfile of the whole replay, to that file
+            import cProfile
+
+            prof = cProfile.Profile()
+            prof.enable()
         t0, c0 = time.perf_counter(), time.process_time()
         bad = 0
         for f, args, r, check in calls:
@@ -68,6 +74,9 @@ def _install() -> None:
             if check and got != r:
                 bad += 1
         dt, dc = time.perf_counter() - t0, time.process_time() - c0
+        if prof is not None:
+            prof.disable()
+            prof.dump_stats(os.environ["QUADLINK_AP_CPROFILE"])
         if lp is not None:
             with open(_REP + ".lines.txt", "w") as fh:
                 lp.print_stats(stream=fh, output_unit=1e-6)
