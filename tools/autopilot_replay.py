@@ -9,7 +9,8 @@
 makes the same calls in a loop with no sockets, checks that everything it asks to send is byte for byte
 what it sent in the run, and prints its CPU time per cycle: the core's own cost, against the program's
 ``cpu_s`` per step in the run (``DIR/run/summary.json``, ``mavlink.hil.cpu_per_step_us``).
-``--lines`` adds a line_profiler report of the named functions (``pip install line_profiler``).
+``--lines`` adds a line_profiler report of the named functions (``pip install line_profiler``);
+``QUADLINK_AP_CPROFILE=FILE`` in the environment of ``replay`` dumps a cProfile of the replay to FILE.
 A developer's tool (docs/architecture.md, "Where a mock step goes"), not part of quadlink's runs.
 """
 
