@@ -618,6 +618,9 @@ class MockAutopilot:
         self._truth_due_T = 0  # steps before this one run on HIL_SENSOR (their truth may not come)
         self._gate_open = cfg.companion_gate_us == 0 or not cfg.lockstep
         self._api_silent = not self._gate_open  # until the gate step (see _run_cycle)
+        # the compiled steady step (bridge.mavlink.autopilot_fast.attach; None: the Python path only): it takes
+        # the steady inputs of receive_hil / receive_mavlink whole, or declines them having changed nothing
+        self._steady: Any = None
 
     # ------------------------------------------------------------------ state
     def _reset_vehicle(self) -> None:
@@ -721,6 +724,8 @@ class MockAutopilot:
         return t
 
     def handle_timer(self, now_us: int) -> None:
+        if self._steady is not None:
+            self._steady.dirty = True  # (a cycle run here moves the stream schedule)
         cfg = self.config
         self._host_us = now_us
         if not cfg.lockstep:
@@ -861,6 +866,8 @@ class MockAutopilot:
 
     def receive_hil(self, data: bytes, now_us: int) -> None:
         """Bytes from the simulator. A complete step runs its cycle before this returns."""
+        if self._steady is not None and self._steady.hil(data, now_us):
+            return  # (autopilot_fast: the steady chunk, compiled)
         self._host_us = now_us
         if not self._hil_connected:
             self._hil_connected = True  # a UDP simulator has no connect event
@@ -1306,6 +1313,8 @@ class MockAutopilot:
     # ------------------------------------------------------------------ MAVLink API links
     def receive_mavlink(self, data: bytes, now_us: int, link: int = 0) -> None:
         """One datagram from a companion or ground station on API link ``link`` (UDP, as PX4's)."""
+        if self._steady is not None and self._steady.api(data, now_us, link):
+            return  # (autopilot_fast: the steady setpoint, compiled)
         self._host_us = now_us
         if not self.config.lockstep:
             self.t_us = now_us - self._boot_host_us

@@ -637,6 +637,10 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
         # loading (or compiling) it must not stall a lockstep step later
         warm_up_compiled_baseline()
         core = MockAutopilot(cfg, nominal, now_us=_now_us(), signing=signing)
+        # the steady lockstep step compiled (bridge.mavlink.autopilot_fast), when this configuration is its own
+        from .autopilot_fast import attach as _attach_steady
+
+        _attach_steady(core)
     except (ValueError, OSError) as e:  # SigningKeyError is a ValueError
         say(str(e))
         return 2
