@@ -462,6 +462,31 @@ def test_a_frame_fed_one_byte_at_a_time_runs_the_cycle_only_when_the_step_is_com
     assert [a.time_usec for a in acts] == [STEP_US]
 
 
+@pytest.mark.parametrize("ahead_us", [2**63 + 5, 2**53 + 1, 10_000_000], ids=["beyond-int64", "beyond-float64",
+                                                                              "10-s-ahead"])
+def test_a_ground_truth_stamped_far_ahead_never_holds_the_estimate(ahead_us):
+    """One hostile HIL_STATE_QUATERNION stamped far ahead: dropped (beyond MAX_TIME_US) or superseded by the
+    next step's truth. The estimate goes on following the simulator as that of a twin that never got it."""
+    benches = [Bench(), Bench()]
+    for k in range(120):  # a slow climb, 1 mm a step
+        for j, b in enumerate(benches):
+            if k == 0:
+                b.connect_sim()
+            b.T += STEP_US
+            b.now += STEP_US
+            b.ap.receive_hil(b.sensor_bytes(b.T, z_m=1e-3 * k), b.now)
+            if k == 5 and j == 1:
+                rejected = b.ap.statistics.rejected_out_of_range
+                b.ap.receive_hil(b.sim.send(m.MAVLink_hil_state_quaternion_message(
+                    b.T + ahead_us, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)), b.now)
+                assert b.ap.statistics.rejected_out_of_range == rejected + (b.T + ahead_us > 2**53)
+            b.timers()
+            b.drain()
+    twin, hit = (b.ap.estimate.position_m[2] for b in benches)
+    assert twin == pytest.approx(0.119, abs=0.03)
+    assert hit == pytest.approx(twin, abs=1e-3)
+
+
 def test_missing_ground_truth_delays_a_step_by_at_most_the_bound():
     b = Bench(truth_wait_us=20_000)
     b.connect_sim()

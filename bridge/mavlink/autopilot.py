@@ -103,9 +103,12 @@ Hostile input (checked at this boundary; nothing from a peer can raise or reach 
 - HIL messages from the simulator with non-finite fields, a non-unit
   quaternion or latitude/longitude outside +-90/+-180 deg are not given to
   the estimator (counted as above); a HIL_SENSOR still clocks its step (so
-  lockstep goes on), the estimate holds. A HIL_SENSOR time beyond
-  ``MAX_TIME_US`` is dropped; one more than ``MAX_HIL_JUMP_US`` ahead of the
-  last starts a new session, as one that goes back by more than 1 s does.
+  lockstep goes on), the estimate holds. A HIL_SENSOR, HIL_STATE_QUATERNION
+  or ODOMETRY time beyond ``MAX_TIME_US`` is dropped; a HIL_SENSOR one more
+  than ``MAX_HIL_JUMP_US`` ahead of the last starts a new session, as one
+  that goes back by more than 1 s does; a truth sample stamped before the
+  newest one drops the newer ones (a clock that went back), so no stray time
+  ahead holds the estimate.
 - Who may change the vehicle's state: only system ids in
   ``trusted_system_ids`` (empty: any system id but 0, MAVLink's broadcast id,
   which no sender may use). From any other system, a command that changes
@@ -927,7 +930,10 @@ class MockAutopilot:
             if not self._truth_per_step or T < self._truth_due_T:
                 self._run_cycle(now_us)  # PX4 runs on the IMU sample; the rest of the step is used next step
         elif mid == _ID_HIL_STATE_QUATERNION:
-            # usable: rates and quaternion finite, the quaternion near unit, lat/lon in range
+            # usable: a time we can keep, rates and quaternion finite, the quaternion near unit, lat/lon in range
+            if f[0] > MAX_TIME_US:
+                self._reject(True)
+                return
             w, x, y, z = f[1], f[2], f[3], f[4]
             if not _isfinite(f[5] + f[6] + f[7]) or not _isfinite(w + x + y + z):
                 self._reject(False)  # still the step's truth for the cycle's trigger: the estimate holds
@@ -941,7 +947,10 @@ class MockAutopilot:
                 self._truth_per_step = True  # (again, after a step without it)
                 self._maybe_run_truth_cycle(now_us)
         elif mid == _ID_ODOMETRY:
-            # usable: x, y, z, vx, vy, vz and q finite, q near unit
+            # usable: a time we can keep, x, y, z, vx, vy, vz and q finite, q near unit
+            if f[0] > MAX_TIME_US:
+                self._reject(True)
+                return
             w, x, y, z = f[4], f[5], f[6], f[7]
             if not _isfinite(f[1] + f[2] + f[3] + f[8] + f[9] + f[10]) or not _isfinite(w + x + y + z):
                 self._reject(False)

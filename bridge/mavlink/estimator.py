@@ -393,6 +393,10 @@ class GroundTruthEstimator(Estimator):
                     pos, vel = (p0, p1, p2), (v0, v1, v2)
                     self._kf = (t, pos, vel, acc)
         queue = self._queue
+        # samples stamped after this one came from a clock that went back (a hostile or restarted
+        # simulator's): dropped, or the oldest-first pick below would hold the estimate behind them
+        while queue and queue[-1].t_us > t:
+            queue.pop()
         queue.append(_TruthSample(t, pos, vel, q, rates))
         # keep what a delayed read can still need, and a bounded backlog
         delay = self.config.delay_us
