@@ -14,11 +14,11 @@ the ground-truth estimator) a steady HIL step is two inputs to ``MockAutopilot``
   kernel call (the same operations in the same order: the same floats and
   bytes; the two 3x3 BLAS products in OpenBLAS's summation order, checked at
   start by ``gemv_orders_match``), packing the streams EXTENDED_SYS_STATE,
-  ESC_STATUS, ODOMETRY, ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED and
-  HIGHRES_IMU; ``FastPath.hil`` folds what changed back into the Python
+  ESC_STATUS, ODOMETRY, ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED,
+  GLOBAL_POSITION_INT and HIGHRES_IMU; ``FastPath.hil`` folds what changed back into the Python
   objects (statistics, sequence tracking, the estimator's sample queue and
   filter, the stream schedule, ``recent_odometry``, the wait). When another
-  stream is due (GLOBAL_POSITION_INT, the 0.5-10 Hz ones) or the vehicle-time
+  stream is due (the 0.5-10 Hz ones) or the vehicle-time
   HEARTBEAT is, the kernel stops after the estimate (the changes up to there are
   the Python path's) and Python's own ``_emit_streams`` and the rest of
   ``_run_cycle`` follow. Three vehicle states are taken: the offboard flight
@@ -811,7 +811,8 @@ class FastPath:
         if (type(data) is not bytes or ap._pending_T is not None or ap._wait_T is not None or not ap._hil_connected
                 or ap.failsafe or ap._landed_since is not None or ap._api_silent or not ap._gate_open
                 or ap._home_enu is None or not ap._odom_per_step or not ap._truth_per_step or ap._hil_step_us is None
-                or ap._last_hil_t < 0):
+                or ap._last_hil_t < 0 or ap._last_odom_t != ap._last_hil_t):
+            # (_last_odom_t: a rejected ODOMETRY stamped ahead makes Python run the next cycle at its truth)
             return self._decline_hil()
         ln = ap.links[0]
         if ap.armed:  # the offboard flight: in the air, a lockstep companion
@@ -866,10 +867,13 @@ class FastPath:
         mav = ln.conn.mav
         I = self.I
         spl = ap._sp_last_t
-        _PUT_I(I, 0, key[0], key[1], lseq, ap._last_hil_t, ap._truth_due_T, ap._hil_offset_us, q[-1].t_us,
-               -1 if spl is None else spl, lim.of_loss_us, -1 if ap._next_vehicle_heartbeat_us is None else
-               ap._next_vehicle_heartbeat_us, kf[0] if has_kf else -1, 1 if has_kf else 0, mav.seq,
-               mav.srcSystem, mav.srcComponent, len(self._plan), idle, hil.mav.seq)
+        try:
+            _PUT_I(I, 0, key[0], key[1], lseq, ap._last_hil_t, ap._truth_due_T, ap._hil_offset_us, q[-1].t_us,
+                   -1 if spl is None else spl, lim.of_loss_us, -1 if ap._next_vehicle_heartbeat_us is None else
+                   ap._next_vehicle_heartbeat_us, kf[0] if has_kf else -1, 1 if has_kf else 0, mav.seq,
+                   mav.srcSystem, mav.srcComponent, len(self._plan), idle, hil.mav.seq)
+        except struct.error:  # a value beyond int64 (none the Python path keeps should be): its step, not ours
+            return self._decline_hil()
         n = len(data)
         e16, u = est._est16, ap._u
         arrs = self._hil_arrays
@@ -1006,8 +1010,11 @@ class FastPath:
         hmav = hil.mav
         mav = conn.mav
         J = self.J
-        _PUT_J(J, 0, sysid, key[1], lseq, cfg.system_id, cfg.component_id, ap.t_us, ap._step_T, hmav.seq, 1,
-               1 if armed else 0)
+        try:
+            _PUT_J(J, 0, sysid, key[1], lseq, cfg.system_id, cfg.component_id, ap.t_us, ap._step_T, hmav.seq, 1,
+                   1 if armed else 0)
+        except struct.error:  # (as in hil)
+            return self._decline_api()
         n = len(data)
         M, u = (mk[1] if armed else self._M0), ap._u
         arrs = self._sp_arrays

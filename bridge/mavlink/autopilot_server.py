@@ -30,6 +30,9 @@ How it works. A thin loop around the sans-IO ``autopilot.MockAutopilot``:
   simulator). In lockstep a HIL step so costs six system calls: the poll and
   the read of the simulator's step, the companion's telemetry, the poll and the
   read of its answer, the actuator message.
+- The steady lockstep (the offboard flight on autopilot_fast's compiled step)
+  runs in ``autopilot_loop``'s compiled loop: the same polls, reads and sends,
+  many steps per call, back to this loop for anything else (its docstring).
 
 ``serve_autopilot`` runs the loop until ``stop()``; ``cli_main(argv)`` is the
 command line (SIGINT/SIGTERM end it cleanly, ``--stats PATH`` writes the
@@ -431,6 +434,7 @@ def serve_autopilot(core: MockAutopilot, hil: Endpoint, links: Sequence[tuple[En
     poller = _Poller()
     api: list[UdpLink] = []
     hil_link = HilClient(hil, poller)
+    fast = None
     wall0 = time.monotonic()
     cpu0 = time.process_time()
     reason = "stopped"
@@ -452,6 +456,11 @@ def serve_autopilot(core: MockAutopilot, hil: Endpoint, links: Sequence[tuple[En
         for i, (ep, lp) in enumerate(links):
             api.append(UdpLink(ep, lp, poller, i, bind_host))
         by_fd = {ln.fd: ln for ln in api}
+        # the steady lockstep's compiled loop (autopilot_loop): the same events and sends, many steps per call;
+        # compiled or loaded here, before the peers are told the ports
+        from .autopilot_loop import make_loop
+
+        fast = make_loop(core, hil_link, api)
         if on_ready is not None:
             on_ready([ln.local_port for ln in api])
         say(f"MAVLink: " + ", ".join(f"{bind_host}:{ln.local_port} -> {ln.remote[0]}:{ln.remote[1]}" for ln in api)
@@ -467,11 +476,14 @@ def serve_autopilot(core: MockAutopilot, hil: Endpoint, links: Sequence[tuple[En
                     say(f"connected to the simulator at {hil.url()}")
                     core.hil_connected(clock_ns() // 1000)
                 timer = get_timer()
-            now = clock_ns() // 1000
-            wait_us = 50_000 if timer is None else min(50_000, max(0, timer - now))
-            if hil_link.sock is None:
-                wait_us = min(wait_us, max(0, int((hil_link._next_try - time.monotonic()) * 1e6)))
-            for fd, mask in poll((wait_us + 999) // 1000):
+            if fast is not None and fast.usable() and not fast.run(receive_hil, receive_api, send_out, clock_ns):
+                wait_us = -1  # (its poll was the round's: straight to the timer check)
+            else:
+                now = clock_ns() // 1000
+                wait_us = 50_000 if timer is None else min(50_000, max(0, timer - now))
+                if hil_link.sock is None:
+                    wait_us = min(wait_us, max(0, int((hil_link._next_try - time.monotonic()) * 1e6)))
+            for fd, mask in (poll((wait_us + 999) // 1000) if wait_us >= 0 else ()):
                 if fd == hil_link.fd:
                     up, data, lost = hil_link.on_event(mask)
                     if up:
@@ -502,6 +514,8 @@ def serve_autopilot(core: MockAutopilot, hil: Endpoint, links: Sequence[tuple[En
                 statustext(sev, text)
                 statustexts_shown += 1
     finally:
+        if fast is not None:
+            say(fast.summary())
         hil_link.close(linger_s=0.5)
         for ln in api:
             ln.close()
