@@ -15,8 +15,9 @@ reported next to a reference measured in the same run:
   noise-proof yardstick of ``inprocess`` and of the plant step;
 - ``inprocess``: the real-time factor of the paper scenario's closed loop
   (``bridge.runner.run_inprocess``, loop only, no figures);
-- ``mock``: a short ``--mode mock`` run (``bridge.mock_run.run_mock`` on
-  ``scenarios/ci_smoke.yaml``): the chain's real-time factor (HIL steps of
+- ``mock``: ``--mode mock`` runs (``bridge.mock_run.run_mock`` on the paper
+  scenario's 20 s flight, 1 s of ``scenarios/ci_smoke.yaml`` with ``--quick``;
+  ``--mock-scenario`` chooses): the chain's real-time factor (HIL steps of
   simulated time per wall second of the simulator's loop) and the whole
   run's (flight seconds per wall second, process start-up included);
 - ``socket_limit``: loopback round trips of small messages between two
@@ -892,7 +893,7 @@ def peak_rss() -> dict[str, float]:
 
 
 def run_bench(*, quick: bool = False, scenario: str = "scenarios/paper_simulink.yaml",
-              mock_scenario: str = "scenarios/ci_smoke.yaml", seconds: float | None = None,
+              mock_scenario: str | None = None, seconds: float | None = None,
               log: Callable[[str], None] = lambda _m: None) -> dict[str, Any]:
     """Every measurement of the bench, as one JSON-able dict (see the module docstring)."""
     from .scenario import load_scenario
@@ -900,7 +901,9 @@ def run_bench(*, quick: bool = False, scenario: str = "scenarios/paper_simulink.
     wall0 = time.perf_counter()
     sc = load_scenario(scenario)
     seconds = seconds if seconds is not None else (1.0 if quick else sc.duration_s)
-    res: dict[str, Any] = {"quick": quick, "scenario": scenario, "machine": machine()}
+    if mock_scenario is None:  # the paper's 20 s flight through the chain; --quick: 1 s of ci_smoke
+        mock_scenario = "scenarios/ci_smoke.yaml" if quick else scenario
+    res: dict[str, Any] = {"quick": quick, "scenario": scenario, "mock_scenario": mock_scenario, "machine": machine()}
 
     log("hot-path steps ...")
     res["per_call_us"] = steps = step_costs(sc, quick)
@@ -1059,7 +1062,7 @@ def table_rows(r: dict[str, Any]) -> list[tuple[str, str, str]]:
     rows.append(("in-process compiled, px4_pid", _fmt(ip["real_time_factor_px4_pid"], "x RT", 1),
                  f"{ip['real_time_factor_px4_pid'] / ip['real_time_factor']:.2f}x the robust run"))
     rows += [
-        ("--mode mock chain (ci_smoke)", _fmt(mk["real_time_factor"], "x RT", 2),
+        (f"--mode mock chain ({mk.get('scenario', '?')})", _fmt(mk["real_time_factor"], "x RT", 2),
          f"whole run {_fmt(mk['run_real_time_factor'], 'x', 2)} (start-up included), "
          f"{_fmt(mk['step_wall_us'], ' us', 0)} a HIL step"),
     ]
@@ -1178,7 +1181,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--json", nargs="?", const="-", default=None, metavar="PATH",
                     help="write the results as JSON to PATH, or to stdout (the table then goes to stderr)")
     ap.add_argument("--scenario", default="scenarios/paper_simulink.yaml", help="in-process scenario")
-    ap.add_argument("--mock-scenario", default="scenarios/ci_smoke.yaml", help="--mode mock scenario")
+    ap.add_argument("--mock-scenario", default=None,
+                    help="--mode mock scenario (default: --scenario's; ci_smoke with --quick)")
     ap.add_argument("--seconds", type=float, default=None,
                     help="simulated seconds of the in-process run (default: the scenario's, 1 with --quick)")
     args = ap.parse_args(argv)

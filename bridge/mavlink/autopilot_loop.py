@@ -502,19 +502,29 @@ class AutopilotLoop:
         ak = [(k, s) for k, s in ln.conn._last_seq.items() if k[0] != 0 and not (trusted and k[0] not in trusted)]
         for j, ((a, b), s) in enumerate(ak):
             self.akeys[j] = (a, b, s)
-        L = self.L
-        L[L_HFD], L[L_UFD], L[L_PHASE] = self.hil_link.fd, self.link.fd, 0
-        L[L_SLICE_END] = now_us + 50_000
-        L[L_NEXT_HB], L[L_IDLE_T], L[L_IDLE_IV] = (ap._next_heartbeat_us, ap._next_idle_status_us,
-                                                   cfg.idle_status_interval_us)
-        L[L_LAST_CYCLE], L[L_WAIT_US], L[L_CAP] = ap._last_cycle_host_us, cfg.companion_wait_us, \
-            cfg.max_datagram_bytes or 0
-        L[L_T], L[L_STEP_T] = ap.t_us, ap._step_T
-        bt = ap._battery_t_us
-        L[L_BT] = -1 if bt is None else bt
-        L[L_N_HKEYS], L[L_N_AKEYS] = len(hk), len(ak)
-        L[L_ODO_N] = 0
-        self.F[F_MAH], self.F[F_BAT_A] = ap._battery_mah, ap._battery_a
+        # host times and intervals the loop adds in int64 (now + wait, 2 * idle interval): beyond 2**62 (a
+        # configuration's "forever") the general loop's Python ints keep them
+        big = 1 << 62
+        if (cfg.companion_wait_us >= big or cfg.idle_status_interval_us >= big or (cfg.max_datagram_bytes or 0) >= big
+                or not (-big < ap._next_heartbeat_us < big) or not (-big < ap._next_idle_status_us < big)
+                or not (-big < ap._last_cycle_host_us < big) or not (-big < now_us < big)):
+            return ()
+        try:
+            L = self.L
+            L[L_HFD], L[L_UFD], L[L_PHASE] = self.hil_link.fd, self.link.fd, 0
+            L[L_SLICE_END] = now_us + 50_000
+            L[L_NEXT_HB], L[L_IDLE_T], L[L_IDLE_IV] = (ap._next_heartbeat_us, ap._next_idle_status_us,
+                                                       cfg.idle_status_interval_us)
+            L[L_LAST_CYCLE], L[L_WAIT_US], L[L_CAP] = ap._last_cycle_host_us, cfg.companion_wait_us, \
+                cfg.max_datagram_bytes or 0
+            L[L_T], L[L_STEP_T] = ap.t_us, ap._step_T
+            bt = ap._battery_t_us
+            L[L_BT] = -1 if bt is None else bt
+            L[L_N_HKEYS], L[L_N_AKEYS] = len(hk), len(ak)
+            L[L_ODO_N] = 0
+            self.F[F_MAH], self.F[F_BAT_A] = ap._battery_mah, ap._battery_a
+        except OverflowError:  # a value beyond int64 (guarded above; this is the backstop)
+            return ()
         fc = ap.flight
         return hk, ak, fc._mix_k[1]
 
@@ -640,7 +650,7 @@ class AutopilotLoop:
             if L[L_PHASE] == 1:
                 ap._wait_T = T
                 ap._wait_start_us = int(L[L_WAIT_START])
-                ap._wait_deadline_us = int(L[L_WAIT_DEADLINE])
+                ap._wait_deadline_us = ap._wait_start_us + ap.config.companion_wait_us  # (FastPath.hil's, in ints)
         if sps:
             fp.taken_api += sps
             conn = ln.conn
