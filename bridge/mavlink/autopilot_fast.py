@@ -64,30 +64,14 @@ from .core import MAVLink_esc_status_message, mavlink2 as m
 from .wire_kernel import crc_x25, frame_in_place, get_f32, get_uint, put_f32, put_uint
 
 refresh_cache_on_change(__file__, (
-    "bridge/mavlink/wire_kernel.py", "controllers/px4_mixer_kernel.py", "sim/exact_math.py"))
+    "bridge/mavlink/wire_kernel.py", "controllers/px4_mixer_kernel.py", "sim/exact_math.py",
+    "bridge/mavlink/libc_kernel.py"))
 
 __all__ = ["FastPath", "hil_chunk", "sp_datagram", "gemv_orders_match", "attach"]
 
-if JIT_ENABLED:
-    from llvmlite import ir as _ir
-    from numba import carray as _carray
-    from numba import types as _nbt
-    from numba.extending import intrinsic as _intrinsic
-
-    @_intrinsic
-    def _voidptr(typingctx, addr):
-        """The address ``addr`` (int64) as a void pointer, for numba.carray (offboard_kernel's)."""
-        sig = _nbt.voidptr(_nbt.int64)
-
-        def codegen(context, builder, signature, args):
-            return builder.inttoptr(args[0], _ir.IntType(8).as_pointer())
-
-        return sig, codegen
-else:  # pragma: no cover - the fast path needs numba; this keeps the module importable
-    def _voidptr(addr):
-        raise NotImplementedError("the compiled step needs numba")
-
-    _carray = _voidptr
+from .libc_kernel import address_table
+from .libc_kernel import carray as _carray
+from .libc_kernel import voidptr as _voidptr
 
 _SENSOR, _HSQ, _ODO, _ESC = (m.MAVLink_hil_sensor_message, m.MAVLink_hil_state_quaternion_message,
                              m.MAVLink_odometry_message, MAVLink_esc_status_message)
@@ -667,26 +651,12 @@ def sp_datagram(data, n, J, C, M, u, tx, f4, u4):
     return size
 
 
-# The kernels' arrays by address (offboard_kernel.address_table's way): a call converts 3 arguments, not 12.
+# The kernels' arrays by address (libc_kernel.address_table): a call converts 3 arguments, not 12.
 HIL_DTYPES = (np.int64, np.float64, np.int64, np.float64, np.float64, np.uint8, np.uint8, np.float32, np.uint32,
               np.float64)  # I, W, S, est16, u, tx, otail, f4, u4, sc
 HIL_NDIMS = (1, 1, 2, 1, 1, 1, 1, 1, 1, 1)
 SP_DTYPES = (np.int64, np.float64, np.float64, np.float64, np.uint8, np.float32, np.uint32)  # J, C, M, u, tx, f4, u4
 SP_NDIMS = (1, 1, 1, 1, 1, 1, 1)
-
-
-def address_table(arrays: Any, dtypes: Any, ndims: Any) -> np.ndarray:
-    """(address, rows, columns) of each array, checked (dtype, dimensions, C order, writable): the caller keeps
-    the arrays alive and the table current."""
-    A = np.zeros(3 * len(arrays), dtype=np.int64)
-    for i, (a, dt, nd) in enumerate(zip(arrays, dtypes, ndims)):
-        if not (isinstance(a, np.ndarray) and a.dtype == np.dtype(dt) and a.ndim == nd and a.flags.c_contiguous
-                and a.flags.writeable):
-            raise ValueError(f"array {i}: {getattr(a, 'dtype', type(a))} {getattr(a, 'shape', '')}")
-        A[3 * i] = a.ctypes.data
-        A[3 * i + 1] = a.shape[0]
-        A[3 * i + 2] = a.shape[1] if nd == 2 else 1
-    return A
 
 
 @kernel
@@ -960,20 +930,27 @@ class FastPath:
             return True
         # _finish_step, disarmed (the zero outputs are in ap._u)
         ap._wait_gate = False
+        self._actuators_out(self.tx[HAC_AT:HAC_AT + hac_n], t)
+        return True
+
+    def _actuators_out(self, frame: np.ndarray, t: int) -> None:
+        """_finish_step's end for the HIL_ACTUATOR_CONTROLS frame a kernel packed: its send, counts and the
+        consumed charge over the vehicle time since the last step (A * s -> mAh)."""
+        ap = self.ap
+        hil = ap.hil
         hst = hil.statistics
         hst.frames_out += 1
-        hst.bytes_out += hac_n
+        hst.bytes_out += frame.size
         hmo = hst.messages_out
         hmo["HIL_ACTUATOR_CONTROLS"] = hmo.get("HIL_ACTUATOR_CONTROLS", 0) + 1
         hmav = hil.mav
         hmav.seq = (hmav.seq + 1) & 0xFF
-        ap._hil_out.append(self.tx[HAC_AT:HAC_AT + hac_n].tobytes())
-        ast.actuator_out += 1
+        ap._hil_out.append(frame.tobytes())
+        ap.statistics.actuator_out += 1
         bt = ap._battery_t_us
         if bt is not None and 0 < t - bt <= 100_000:
             ap._battery_mah += ap._battery_a * (t - bt) * 1e-6 / 3.6
         ap._battery_t_us = t
-        return True
 
     def _decline_hil(self) -> bool:
         self.declined_hil += 1
@@ -1064,18 +1041,7 @@ class FastPath:
             if sat:
                 ast.mixer_saturations += 1
             ap._controls = controls
-        hst = hil.statistics
-        hst.frames_out += 1
-        hst.bytes_out += size
-        hmo = hst.messages_out
-        hmo["HIL_ACTUATOR_CONTROLS"] = hmo.get("HIL_ACTUATOR_CONTROLS", 0) + 1
-        hmav.seq = (hmav.seq + 1) & 0xFF
-        ap._hil_out.append(self.tx2[:size].tobytes())
-        ast.actuator_out += 1
-        bt = ap._battery_t_us
-        if bt is not None and 0 < t - bt <= 100_000:
-            ap._battery_mah += ap._battery_a * (t - bt) * 1e-6 / 3.6
-        ap._battery_t_us = t
+        self._actuators_out(self.tx2[:size], t)
         return True
 
     def _decline_api(self) -> bool:

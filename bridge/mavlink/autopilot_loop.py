@@ -75,39 +75,29 @@ F_MAH, F_BAT_A = 0, 1  # F (float64): the battery's integral and current
 MAX_KEYS = 8
 Q_COLS = 14  # a truth sample: T, position (3), velocity (3), quaternion (4), rates (3)
 
-_POLLIN = 1
-_MSG_DONTWAIT = 0x40
-_CLOCK_MONOTONIC = 1
-_EINTR = 4
-_EAGAIN = 11
-_AF_INET = 2
+from .libc_kernel import AF_INET as _AF_INET
+from .libc_kernel import CLOCK_MONOTONIC as _CLOCK_MONOTONIC
+from .libc_kernel import EAGAIN as _EAGAIN
+from .libc_kernel import EINTR as _EINTR
+from .libc_kernel import MSG_DONTWAIT as _MSG_DONTWAIT
+from .libc_kernel import POLLIN as _POLLIN
+
 _RECV = 65536
 
 if JIT_ENABLED:
-    from llvmlite import ir
-    from numba import types
-    from numba.core.extending import intrinsic
-
     from .wire_kernel import get_uint
 
     refresh_cache_on_change(__file__, ("bridge/mavlink/autopilot_fast.py", "bridge/mavlink/wire_kernel.py",
+                                       "bridge/mavlink/libc_kernel.py",
                                        "controllers/px4_mixer_kernel.py", "sim/exact_math.py"))
-    _poll = types.ExternalFunction("poll", types.int32(types.intp, types.uint64, types.int32))
-    _recv = types.ExternalFunction("recv", types.intp(types.int32, types.intp, types.uintp, types.int32))
-    _send = types.ExternalFunction("send", types.intp(types.int32, types.intp, types.uintp, types.int32))
-    _recvfrom = types.ExternalFunction("recvfrom", types.intp(types.int32, types.intp, types.uintp, types.int32,
-                                                              types.intp, types.intp))
-    _sendto = types.ExternalFunction("sendto", types.intp(types.int32, types.intp, types.uintp, types.int32,
-                                                          types.intp, types.uint32))
-    _clock_gettime = types.ExternalFunction("clock_gettime", types.int32(types.int32, types.intp))
-    _errno_location = types.ExternalFunction("__errno_location", types.intp())
-
-    @intrinsic
-    def _load_i32(typingctx, addr):
-        """The int32 at address ``addr`` (errno)."""
-        def codegen(context, builder, signature, args):
-            return builder.load(builder.inttoptr(args[0], ir.IntType(32).as_pointer()))
-        return types.int32(types.intp), codegen
+    from .libc_kernel import clock_gettime as _clock_gettime
+    from .libc_kernel import errno_location as _errno_location
+    from .libc_kernel import load_i32 as _load_i32
+    from .libc_kernel import poll as _poll
+    from .libc_kernel import recv as _recv
+    from .libc_kernel import recvfrom as _recvfrom
+    from .libc_kernel import send as _send
+    from .libc_kernel import sendto as _sendto
 
     _hil_chunk, _sp_datagram = apf.hil_chunk, apf.sp_datagram
 

@@ -46,29 +46,11 @@ refresh_cache_on_change(__file__, (
     "controllers/outer_loop_kernel.py", "controllers/outer_loop.py", "controllers/differentiators.py",
     "controllers/estimators.py", "controllers/allocation.py", "controllers/px4_pid_kernel.py",
     "controllers/px4_pid.py", "controllers/px4_mixer.py", "controllers/px4_mixer_kernel.py", "sim/exact_math.py",
-    "controllers/reference_kernel.py", "controllers/reference.py"))
+    "controllers/reference_kernel.py", "controllers/reference.py", "bridge/mavlink/libc_kernel.py"))
 
-if JIT_ENABLED:
-    from llvmlite import ir
-    from numba import types
-    from numba.extending import intrinsic
-
-    @intrinsic
-    def _voidptr(typingctx, addr):
-        """The address ``addr`` (int64) as a void pointer, for numba.carray."""
-        sig = types.voidptr(types.int64)
-
-        def codegen(context, builder, signature, args):
-            return builder.inttoptr(args[0], ir.IntType(8).as_pointer())
-
-        return sig, codegen
-
-    from numba import carray as _carray
-else:  # pragma: no cover - the fused step needs numba; this keeps the module importable
-    def _voidptr(addr):
-        raise NotImplementedError("the fused step needs numba")
-
-    _carray = _voidptr
+from .libc_kernel import address_table as _address_table
+from .libc_kernel import carray as _carray
+from .libc_kernel import voidptr as _voidptr
 
 # I: the fused step's integer state and counters (int64), copied in when the companion enters the fused
 # step and out when it leaves (-1: None)
@@ -346,15 +328,7 @@ def address_table(arrays) -> np.ndarray:
     order, writable): the caller keeps the arrays alive and the table current."""
     if len(arrays) != len(ARRAY_DTYPES):
         raise ValueError("fused_step takes 25 arrays")
-    A = np.zeros(3 * len(arrays), dtype=np.int64)
-    for i, (a, dt, nd) in enumerate(zip(arrays, ARRAY_DTYPES, ARRAY_NDIMS)):
-        if not (isinstance(a, np.ndarray) and a.dtype == np.dtype(dt) and a.ndim == nd and a.flags.c_contiguous
-                and a.flags.writeable):
-            raise ValueError(f"fused_step's array {i}: {getattr(a, 'dtype', type(a))} {getattr(a, 'shape', '')}")
-        A[3 * i] = a.ctypes.data
-        A[3 * i + 1] = a.shape[0]
-        A[3 * i + 2] = a.shape[1] if nd == 2 else 1
-    return A
+    return _address_table(arrays, ARRAY_DTYPES, ARRAY_NDIMS)
 
 
 @kernel

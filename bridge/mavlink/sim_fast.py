@@ -71,16 +71,12 @@ T_SIZE = 7
 # S rows: the interval streams in hil.STREAM_IDS order: the kernel's KIND (-1: not packed here), interval, next due.
 MAX_KEYS = 8  # (system, component) senders whose sequence numbers it follows
 
-_POLLIN = 1
-_MSG_DONTWAIT = 0x40
-_CLOCK_MONOTONIC = 1
-_EINTR = 4
+from .libc_kernel import CLOCK_MONOTONIC as _CLOCK_MONOTONIC
+from .libc_kernel import EINTR as _EINTR
+from .libc_kernel import MSG_DONTWAIT as _MSG_DONTWAIT
+from .libc_kernel import POLLIN as _POLLIN
 
 if JIT_ENABLED:
-    from llvmlite import ir
-    from numba import types
-    from numba.core.extending import intrinsic
-
     from sim import plant_kernel as PK
 
     from ..compiled_plant import MOT_U, plant_advance
@@ -91,20 +87,15 @@ if JIT_ENABLED:
                                        "bridge/compiled_plant.py", "bridge/truthlog.py", "sim/plant_kernel.py",
                                        "sim/motor.py", "sim/sensors_kernel.py", "sim/sensors.py", "sim/wind_kernel.py",
                                        "sim/wind.py", "sim/exact_math.py", "controllers/motor_loop.py",
-                                       "bridge/mavlink/units.py"))
-    # libc by name (resolved in the process at load time, so the kernel stays cacheable); pointers as intp
-    _poll = types.ExternalFunction("poll", types.int32(types.intp, types.uint64, types.int32))
-    _recv = types.ExternalFunction("recv", types.intp(types.int32, types.intp, types.uintp, types.int32))
-    _send = types.ExternalFunction("send", types.intp(types.int32, types.intp, types.uintp, types.int32))
-    _clock_gettime = types.ExternalFunction("clock_gettime", types.int32(types.int32, types.intp))
-    _errno_location = types.ExternalFunction("__errno_location", types.intp())
-
-    @intrinsic
-    def _load_i32(typingctx, addr):
-        """The int32 at address ``addr`` (errno)."""
-        def codegen(context, builder, signature, args):
-            return builder.load(builder.inttoptr(args[0], ir.IntType(32).as_pointer()))
-        return types.int32(types.intp), codegen
+                                       "bridge/mavlink/units.py", "bridge/mavlink/libc_kernel.py"))
+    # libc by name (bridge/mavlink/libc_kernel.py: resolved in the process at load time, so the kernel stays
+    # cacheable)
+    from .libc_kernel import clock_gettime as _clock_gettime
+    from .libc_kernel import errno_location as _errno_location
+    from .libc_kernel import load_i32 as _load_i32
+    from .libc_kernel import poll as _poll
+    from .libc_kernel import recv as _recv
+    from .libc_kernel import send as _send
 
     _X_CRASHED = PK.X_CRASHED
 else:
