@@ -100,15 +100,19 @@ def _chunk_parts(what: str, chunk: bytes, sim2: MavlinkConnection) -> list[bytes
     return [chunk]
 
 
-def _fly(loop: bool, plant_bug: bool = False) -> dict[str, Any]:
+def _fly(loop: bool, plant_bug: bool = False, events: bool = True, **config: Any) -> dict[str, Any]:
     """serve_autopilot (on a thread) against the scripted simulator and companion; what they received, the
-    statistics, the loop's work."""
+    statistics, the loop's work. ``events=False``: a plain flight (none of CHUNK_EVENTS, API_EVENTS, the
+    reconnect); ``config``: AutopilotConfig values over the test's."""
+    chunk_events, api_events = (CHUNK_EVENTS, API_EVENTS) if events else ({}, {})
+    reconnect_at = RECONNECT_AT if events else -1
     warm_up_compiled_baseline()
     sc, step, hil, ap0 = simulator_and_autopilot(SCENARIO, ["duration_s=2.5"], ["--trusted-sysid", "1"])
     # the host-time timers out of the way (their bytes would fall on other steps in another run); the lockstep
     # wait long enough for a loaded machine, short enough for the test
     cfg = dataclasses.replace(ap0.config, heartbeat_interval_us=10**12, idle_status_interval_us=10**12,
                               companion_wait_us=1_500_000)
+    cfg = dataclasses.replace(cfg, **config)
     core = MockAutopilot(cfg, ap0.nominal, now_us=_now_us())
     assert (apf.attach(core) is not None) == JIT_ENABLED
     comp = _companion(sc)
@@ -222,8 +226,8 @@ def _fly(loop: bool, plant_bug: bool = False) -> dict[str, Any]:
                             core_t[0] = msg.time_usec
                     comp.receive_data(data, now_v)
                     what = ""
-                    if steps in API_EVENTS and steps not in api_done:
-                        what = API_EVENTS[steps]
+                    if steps in api_events and steps not in api_done:
+                        what = api_events[steps]
                         api_done.add(steps)
                         if what == "mute":
                             muted = True
@@ -241,7 +245,7 @@ def _fly(loop: bool, plant_bug: bool = False) -> dict[str, Any]:
                     continue
                 if steps >= STEPS:
                     break  # (the last step answered: the autopilot has nothing more to say)
-                if steps == RECONNECT_AT and not reconnected:  # the simulator leaves and comes back (same core)
+                if steps == reconnect_at and not reconnected:  # the simulator leaves and comes back (same core)
                     reconnected = True
                     p.unregister(sock.fileno())
                     sock.close()
@@ -258,7 +262,7 @@ def _fly(loop: bool, plant_bug: bool = False) -> dict[str, Any]:
                     comp.handle_timer(now_v)
                     comp_out(now_v)
                 chunk = hil.data_to_send()
-                for part in _chunk_parts(CHUNK_EVENTS.get(steps, ""), chunk, sim2):
+                for part in _chunk_parts(chunk_events.get(steps, ""), chunk, sim2):
                     sock.sendall(part)
                     time.sleep(0.002) if len(part) < len(chunk) else None
         stop.set()
@@ -339,6 +343,17 @@ def test_the_compiled_loop_sends_and_counts_exactly_what_the_general_loop_does()
         for (na, va), (nb, vb) in zip(sa[1], sb[1]):
             assert (na, va) == (nb, vb), f"state differs in {na}"
     assert sa == sb
+
+
+def test_a_lockstep_wait_beyond_int64s_sums_neither_times_out_nor_stops_the_autopilot():
+    """companion_wait_us of a "forever" (2**63 - 1, 2**63: beyond what the loop's int64 sums hold): every step
+    waits for its setpoint as the general loop's Python ints make it wait; serve_autopilot does not raise."""
+    if not JIT_ENABLED:
+        return
+    for wait in (2**63 - 1, 2**63):
+        r = _fly(loop=True, events=False, companion_wait_us=wait)
+        st = r["stats"]["autopilot"]
+        assert st["companion_timeouts"] == 0 and st["companion_matched"] > 2000, (wait, st)
 
 
 def test_a_planted_difference_in_what_the_loop_sends_is_caught():
