@@ -218,8 +218,10 @@ def test_behind_a_companion_gate_the_compiled_loop_steps_as_the_python_steps_and
         tmp_path: Path) -> None:
     """PX4's chain: the simulator keeps within the gate's lag of the companion's stamps (CompanionGate). A
     scripted autopilot answers every step and stamps each answered step's time, except for a stretch of
-    steps with no stamps (a hold, then the gate's release). Both paths send the same bytes; before the
-    stretch no HIL_SENSOR is ever more than lag + one step past the newest stamp sent before it."""
+    steps with no stamps (a hold, then the gate's release), and one datagram that is no stamp. Both paths send
+    the same bytes and count the stray; before the stretch no HIL_SENSOR is ever more than lag + one step
+    past the newest stamp sent before it. The compiled loop reads the stamps itself: Python steps only where
+    a hold ends (its wait is Python's)."""
     from bridge.mavlink.sim_server import CompanionGate
 
     lag_us, quiet = 5000, range(200, 240)
@@ -241,6 +243,8 @@ def test_behind_a_companion_gate_the_compiled_loop_steps_as_the_python_steps_and
             if k not in quiet:
                 stamp.sendto(t_us.to_bytes(8, "little", signed=True), ("127.0.0.1", port))
                 sent[0] = t_us
+            if k == 100:
+                stamp.sendto(b"not a stamp", ("127.0.0.1", port))
             return answer(k, t_us)
 
         ap.answer = answer_and_stamp  # type: ignore[method-assign]
@@ -257,15 +261,18 @@ def test_behind_a_companion_gate_the_compiled_loop_steps_as_the_python_steps_and
             gate.close()
         assert "result" in out
         runs.append((bytes(ap.received), ap.times, newest, core.statistics.as_dict(), core.conn.statistics.as_dict(),
-                     (tmp_path / f"{name}.f64").read_bytes(), gate.holds, python_steps[0]))
-    (rx_c, t_c, new_c, hil_c, link_c, log_c, holds_c, py_c), (rx_p, t_p, new_p, hil_p, link_p, log_p, holds_p, _) = runs
+                     (tmp_path / f"{name}.f64").read_bytes(), gate.holds, python_steps[0], gate.bad_datagrams))
+    ((rx_c, t_c, new_c, hil_c, link_c, log_c, holds_c, py_c, bad_c),
+     (rx_p, t_p, new_p, hil_p, link_p, log_p, holds_p, _, bad_p)) = runs
     assert rx_c == rx_p and t_c == t_p and log_c == log_p and hil_c == hil_p and link_c == link_p
+    assert bad_c == bad_p == 1
     for times, newest in ((t_c, new_c), (t_p, new_p)):
         for k in range(1, quiet.start):  # (step 0's sensor precedes every stamp)
             assert times[k] <= newest[k] + lag_us + 1000, (k, times[k], newest[k])
     assert holds_c >= 1 and holds_p >= 1  # the quiet stretch held the simulator until the gate let go
     if JIT_ENABLED:
-        assert py_c < STEPS // 2, py_c
+        # (the first step, and the one after each hold: before the loop read the stamps, 42 with 23 holds)
+        assert py_c <= holds_c + 5, (py_c, holds_c)
 
 
 @pytest.mark.parametrize("hostile", ["time_usec near 2**64", "a gate stamp near 2**63"])

@@ -19,7 +19,10 @@ returns to Python only when something is not the steady step:
 - the wall-clock slice is over, the duration reached, the stop bound near
   (``stop`` is Python's), no answer came, a client knocks on the listener,
   the socket failed or closed, a send was short, the vehicle crashed, the
-  truth block is full, or the noise buffers need drawing (numpy's generators).
+  truth block is full, or the noise buffers need drawing (numpy's generators);
+- the companion gate holds (``sim_server.CompanionGate``, PX4's chain: its
+  wait is Python's). The loop reads the gate's stamps itself, when and as
+  ``CompanionGate.holding`` reads them before each step of the Python path.
 
 Nothing is decided differently: every check comes before the step changes
 anything, and the step is ``step_on_answer``'s operation for operation (the
@@ -28,8 +31,8 @@ same kernels: hil_kernel's decode and ``encode_step``, compiled_plant's
 and are folded into the statistics objects on every return (``SteadyLoop``),
 so Python sees the state it would have made itself (tests/test_sim_steady_loop.py
 flies both). Only for the simulator program's own case: a compiled plant, the
-lean step, a TcpServer, the compiled truth log or none; with a companion gate,
-between two of its reads (``CompanionGate.fast_limits``).
+lean step, a TcpServer, the compiled truth log or none; with or without a
+companion gate.
 """
 
 from __future__ import annotations
@@ -48,7 +51,7 @@ from sim.jit import JIT_ENABLED, kernel, refresh_cache_on_change
 
 __all__ = ["SteadyLoop", "steady_loop", "CARRY_ON", "R_SLICE", "R_LIMIT", "R_TIMEOUT", "R_INTERRUPTED", "R_UNTAKEN",
            "R_RECV_END", "R_SEND_SHORT", "R_CRASHED", "R_BLOCK_FULL", "R_LISTENER", "R_STOP_CHECK",
-           "R_NOISE", "R_GATE", "NO_GATE"]
+           "R_NOISE", "R_GATE", "GATE_MAX_LAG_US"]
 
 # Why steady_loop returned.
 (R_SLICE, R_LIMIT, R_TIMEOUT, R_INTERRUPTED, R_UNTAKEN, R_RECV_END, R_SEND_SHORT, R_CRASHED, R_BLOCK_FULL,
@@ -56,18 +59,19 @@ __all__ = ["SteadyLoop", "steady_loop", "CARRY_ON", "R_SLICE", "R_LIMIT", "R_TIM
 # after these the caller checks what it checks before a step and calls again (the rest: its general loop's,
 # or R_UNTAKEN's answer to its Python step)
 CARRY_ON = (R_BLOCK_FULL, R_CRASHED, R_SEND_SHORT, R_INTERRUPTED, R_STOP_CHECK, R_NOISE, R_GATE)
-NO_GATE = (2**62, float("inf"))  # run's gate limits without a companion gate
+GATE_MAX_LAG_US = 2**62  # the loop's int64 gate arithmetic (t - lag) holds lags up to this
 
 # I: the loop's integer state (in and out) and, from C_STEPS on, the counters it adds (folded, then zeroed).
 (I_FD, I_LISTENER_FD, I_SEQ, I_ARMED, I_LAST_SENSOR_T, I_FIRST_THRUST, I_HAS_OFF, I_OFF, I_T_US, I_T0, I_T_END,
  I_MATCH_TIME, I_N, I_STEP_US, I_PHYS_US, I_W_DRAWS, I_S_DRAWS, I_EPOCH, I_ROWS, I_LOG, I_CRASHED, I_N_KEYS, I_RX_N,
- I_RESULT, I_ERRNO, I_TX_SIZE, I_T0_PENDING, I_GATE_T,
+ I_RESULT, I_ERRNO, I_TX_SIZE, I_T0_PENDING, I_GATE_FD, I_GATE_HAS, I_GATE_LATEST, I_GATE_LAG,
  C_STEPS, C_ACTUATORS, C_NAN, C_CLAMPED, C_DISARMED, C_SENSOR, C_GPS, C_HSQ, C_RPM, C_ESC, C_ODOM, C_FRAMES_OUT,
- C_BYTES_OUT, C_FRAMES_IN, C_BYTES_IN, C_CRC_BYTES, C_DROPS, C_RECEIVED, C_SENT, C_ANSWERED) = range(48)
-I_SIZE = 48
-# T: wall-clock state (monotonic seconds) and the timing sums it adds.
-T_SLICE_END, T_STOP_BY, T_SENT, T_COMPUTE, T_WAIT, T_OVERLAPPED, T_GATE_WALL = range(7)
-T_SIZE = 7
+ C_BYTES_OUT, C_FRAMES_IN, C_BYTES_IN, C_CRC_BYTES, C_DROPS, C_RECEIVED, C_SENT, C_ANSWERED, C_GATE_BAD) = range(52)
+I_SIZE = 52
+# T: wall-clock state (monotonic seconds) and the timing sums it adds; the companion gate's clocks and bounds.
+(T_SLICE_END, T_STOP_BY, T_SENT, T_COMPUTE, T_WAIT, T_OVERLAPPED, T_GATE_DRAINED, T_GATE_LAST, T_GATE_RELEASE,
+ T_GATE_READ) = range(10)
+T_SIZE = 10
 # S rows: the interval streams in hil.STREAM_IDS order: the kernel's KIND (-1: not packed here), interval, next due.
 MAX_KEYS = 8  # (system, component) senders whose sequence numbers it follows
 
@@ -82,6 +86,7 @@ if JIT_ENABLED:
     from ..compiled_plant import MOT_U, plant_advance
     from ..truthlog import _truth_row
     from .hil_kernel import KIND_RAW_RPM, S_FRAMES, S_GPS_SENT, decode_actuators, encode_step
+    from .wire_kernel import get_uint
 
     refresh_cache_on_change(__file__, ("bridge/mavlink/hil_kernel.py", "bridge/mavlink/wire_kernel.py",
                                        "bridge/compiled_plant.py", "bridge/truthlog.py", "sim/plant_kernel.py",
@@ -110,9 +115,10 @@ def _now(ts):
 
 
 def steady_loop(I, T, rx, pfd, ts, S, keys, lastu, idle, P, tx, pay, f4, u4, SST, H, plan, controls, head,
-                block, D, speed_loop):
+                block, D, speed_loop, gbuf):
     """Steady lockstep steps until one needs Python (module docstring); the reason (R_*). ``P``:
-    plant_advance's arrays (PackedPlant.args); ``block``: truth rows, filled from I[I_ROWS] on."""
+    plant_advance's arrays (PackedPlant.args); ``block``: truth rows, filled from I[I_ROWS] on; ``gbuf``: the
+    gate's receive buffer (CompanionGate._drain's 64 bytes)."""
     fd = I[I_FD]
     n = I[I_N]
     step_us = I[I_STEP_US]
@@ -130,10 +136,27 @@ def steady_loop(I, T, rx, pfd, ts, S, keys, lastu, idle, P, tx, pay, f4, u4, SST
         t = I[I_T_US]
         if t >= I[I_T_END]:
             return R_LIMIT
-        # the companion gate (sim_server.CompanionGate.fast_limits): past its stamp's lag, or when it is due a
-        # read, its holding() decides, in Python, as before every step of the Python path
-        if t > I[I_GATE_T] or now >= T[T_GATE_WALL]:
-            return R_GATE
+        # the companion gate: CompanionGate.holding, as before every step of the Python path (its stamps read
+        # past the lag or when due a read); while it holds, Python waits
+        if I[I_GATE_FD] >= 0:
+            lim = t - I[I_GATE_LAG]  # (t - latest <= lag without an int64 overflow for any stamp)
+            if not (I[I_GATE_HAS] != 0 and I[I_GATE_LATEST] >= lim and now - T[T_GATE_DRAINED] < T[T_GATE_READ]):
+                T[T_GATE_DRAINED] = now
+                while True:  # CompanionGate._drain
+                    got = _recv(I[I_GATE_FD], gbuf.ctypes.data, gbuf.size, _MSG_DONTWAIT)
+                    if got < 0:
+                        break
+                    if got != 8:
+                        I[C_GATE_BAD] += 1
+                        continue
+                    stamp = np.int64(get_uint(gbuf, 0, 8, 0, 8))
+                    if I[I_GATE_HAS] == 0 or stamp > I[I_GATE_LATEST]:
+                        I[I_GATE_LATEST] = stamp
+                    I[I_GATE_HAS] = 1
+                    T[T_GATE_LAST] = _now(ts)
+                if (I[I_GATE_HAS] != 0 and I[I_GATE_LATEST] < lim
+                        and _now(ts) - T[T_GATE_LAST] < T[T_GATE_RELEASE]):
+                    return R_GATE
         if I[I_LOG] != 0 and I[I_ROWS] >= block.shape[0]:
             return R_BLOCK_FULL
         # the noise buffers refilled (CompiledPlant.ensure_noise) before the answer: nothing else draws from
@@ -349,14 +372,16 @@ class SteadyLoop:
         self._first_thrust_clock = FirstThrustClock
         # compile (or load numba's cache) now, not in the first steady step: a call that returns at once
         self.T[T_SLICE_END] = -np.inf
-        self.I[I_GATE_T], self.T[T_GATE_WALL] = NO_GATE
+        self.I[I_GATE_FD] = -1
+        self.gbuf = np.zeros(64, dtype=np.uint8)
         self._call(np.zeros(0, dtype=np.uint8))
 
     def _call(self, rx: np.ndarray) -> int:
         lean, plant = self.lean, self.plant
         return int(steady_loop(self.I, self.T, rx, self.pfd, self.ts, self.S, self.keys, self.lastu,
                                float(plant.sim._idle), plant._args, lean.tx, lean.pay, lean.f4, lean.u4, lean.SST,
-                               lean.H, self.plan, lean.controls, lean.head, self.block, self.D, self.speed_loop))
+                               lean.H, self.plan, lean.controls, lean.head, self.block, self.D, self.speed_loop,
+                               self.gbuf))
 
     def usable(self) -> bool:
         """Whether the state allows the loop now: what ``step_on_answer`` would otherwise take in Python."""
@@ -374,11 +399,10 @@ class SteadyLoop:
         return isinstance(start, self._first_thrust_clock) and bool(start.cores) and start.cores[0] is self.core
 
     def run(self, buf: bytearray, t_sent: float, slice_end: float, stop_by: float, t_end_us: int,
-            gate: tuple[int, float] = NO_GATE) -> int:
+            gate: Any = None) -> int:
         """Steps until one needs Python; the reason (R_*). ``buf``: the caller's receive buffer (R_UNTAKEN:
         the answer is in ``buf[:rx_n]``); times on time.monotonic's clock; ``t_end_us``: the simulator time
-        to stop at (the duration); ``gate``: (simulator time, wall time) up to which the companion gate
-        holds nothing without a read (``CompanionGate.fast_limits``; R_GATE past either)."""
+        to stop at (the duration); ``gate``: the run's CompanionGate (R_GATE: it holds), or None."""
         core, plant, lean, I, T = self.core, self.plant, self.lean, self.I, self.T
         if buf is not self._rx:
             self._rx, self._rx_u8 = buf, np.frombuffer(buf, dtype=np.uint8)
@@ -402,12 +426,25 @@ class SteadyLoop:
         for j, s in enumerate(core._streams):
             self.S[j, 1], self.S[j, 2] = s.interval_us, s.next_due_us
         T[T_SENT], T[T_SLICE_END], T[T_STOP_BY] = t_sent, slice_end, stop_by
-        I[I_GATE_T], T[T_GATE_WALL] = gate
+        if gate is None:
+            I[I_GATE_FD] = -1
+        else:
+            if not 0 <= gate.lag_us <= GATE_MAX_LAG_US:
+                raise ValueError(f"a companion gate's lag of {gate.lag_us} us is beyond the loop's int64 arithmetic")
+            I[I_GATE_FD], I[I_GATE_LAG] = gate.sock.fileno(), gate.lag_us
+            I[I_GATE_HAS], I[I_GATE_LATEST] = (0, 0) if gate.latest_us is None else (1, gate.latest_us)
+            T[T_GATE_DRAINED], T[T_GATE_LAST] = gate._drained_at, gate._last_wall
+            T[T_GATE_RELEASE], T[T_GATE_READ] = gate.release_s, gate.read_s
         T[T_COMPUTE] = T[T_WAIT] = T[T_OVERLAPPED] = 0.0
         code = R_INTERRUPTED  # what the kernel's state says when a signal handler raises on its way back
         try:
             code = self._call(self._rx_u8)
         finally:  # the steps it took, into the Python objects, even then (its plant already moved on)
+            if gate is not None:  # what its reads changed
+                gate.bad_datagrams += int(I[C_GATE_BAD])
+                if I[I_GATE_HAS]:
+                    gate.latest_us = int(I[I_GATE_LATEST])
+                gate._drained_at, gate._last_wall = float(T[T_GATE_DRAINED]), float(T[T_GATE_LAST])
             self._fold(code)
         return code
 

@@ -64,15 +64,16 @@ simulator does changes in between). ``timing`` then counts
 step's sensors sent: the whole critical path but the kernel's wake-up.
 
 The compiled steady loop (``quadlink sim``; ``serve_hil(compiled_steady=True)``
-on a compiled plant, with the compiled truth log or none; with a companion gate
-between two of its reads, ``CompanionGate.fast_limits``):
+on a compiled plant, with the compiled truth log or none; behind a companion
+gate too, whose stamps it reads as ``CompanionGate.holding`` does):
 the fast path's steps run inside one compiled call (``sim_fast.steady_loop``:
 the wait, the receive, the decode, the step, the frames, the send and the
 truth row, on libc's socket calls), which comes back here only for what is
 not the steady step (that answer then goes to ``step_on_answer``), a client
-knocking on the listener (it watches it, so its slice is ``_STEADY_SLICE_S``)
-or ``stop``'s 50 ms bound. The same bytes, rows and counters
-(tests/test_sim_steady_loop.py), and no Python in a steady step.
+knocking on the listener (it watches it, so its slice is ``_STEADY_SLICE_S``),
+``stop``'s 50 ms bound, or the gate holding (the wait is here). The same
+bytes, rows and counters (tests/test_sim_steady_loop.py), and no Python in a
+steady step.
 
 ``--hil`` listens on 127.0.0.1 unless another address is given; a
 non-loopback one prints a warning on stderr.
@@ -226,6 +227,7 @@ class CompanionGate:
         self.sock.bind((host, port))
         self.sock.setblocking(False)
         self.lag_us, self.release_s = int(lag_us), float(release_s)
+        self.read_s = _GATE_READ_S  # (sim_fast's loop reads the stamps as holding() does: these fields)
         self.latest_us: int | None = None
         self._last_wall = 0.0  # when the latest stamp was read (at most _GATE_READ_S after it came)
         self._drained_at = 0.0
@@ -257,17 +259,6 @@ class CompanionGate:
         self._drain()
         return (self.latest_us is not None and t_us - self.latest_us > self.lag_us
                 and time.monotonic() - self._last_wall < self.release_s)
-
-    def fast_limits(self, t_us: int) -> tuple[int, float] | None:
-        """(simulator time, wall time) up to which ``holding`` returns False without reading the socket,
-        seen from a simulator at ``t_us`` that holding() has just let step: what sim_fast's loop may step
-        through before asking again. None when every holding() reads (no stamp yet, or released: past
-        the lag with the stamps stopped)."""
-        latest = self.latest_us
-        if latest is None or t_us - latest > self.lag_us:
-            return None
-        # (a stamp near 2**63, hostile or broken, must not overflow the loop's int64 limit)
-        return min(latest + self.lag_us, 2**62), self._drained_at + _GATE_READ_S
 
     def wait(self, timeout_s: float) -> None:
         import select
@@ -320,7 +311,8 @@ def serve_hil(
             steady = sim_fast.SteadyLoop(core, transport, truth_log)  # compiled (or loaded) here, before the clocks
         except NotImplementedError:
             steady = None
-        steady_on, untaken, no_gate = sim_fast.CARRY_ON, sim_fast.R_UNTAKEN, sim_fast.NO_GATE
+        steady_on, untaken = sim_fast.CARRY_ON, sim_fast.R_UNTAKEN
+        gate_fits = gate is None or 0 <= gate.lag_us <= sim_fast.GATE_MAX_LAG_US
         interrupted = sim_fast.R_INTERRUPTED
     boot_pacer = Pacer(1.0)  # the boot: real time at most (below)
     sim = core.sim
@@ -427,16 +419,12 @@ def serve_hil(
                             or (not flag_warned and statistics.autopilot_lockstep_flag is False)
                             or (gate is not None and gate.holding(sim.t_us))):
                         break
-                    compiled = steady is not None and steady.usable()
-                    if compiled:  # and the gate's limits (None: this step on the Python path)
-                        gate_limits = no_gate if gate is None else gate.fast_limits(sim.t_us)
-                        compiled = gate_limits is not None
+                    compiled = steady is not None and steady.usable() and gate_fits
                     if t_sent >= (steady_end if compiled else slice_end):
                         break
                     if compiled:
                         # many steps in one call (sim_fast); back here for what needs Python
-                        code = steady.run(buf, t_sent, steady_end, monotonic() + _FAST_STOP_S, t_end_us,
-                                          gate_limits)
+                        code = steady.run(buf, t_sent, steady_end, monotonic() + _FAST_STOP_S, t_end_us, gate)
                         c_s, w_s, o_s, k = steady.timing()
                         compute_s, answer_wait_s, overlapped_s, answered = (
                             compute_s + c_s, answer_wait_s + w_s, overlapped_s + o_s, answered + k)
@@ -564,6 +552,9 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
         return EXIT_BAD_INPUT
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         say(f"--duration: expected seconds > 0, found {args.duration}")
+        return EXIT_BAD_INPUT
+    if not 0 <= args.gate_lag_us <= 2**62:
+        say(f"--gate-lag-us: expected microseconds from 0 to 2**62, found {args.gate_lag_us}")
         return EXIT_BAD_INPUT
     try:
         scenario = load_scenario(args.scenario, args.overrides)
