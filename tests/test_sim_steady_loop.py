@@ -105,7 +105,7 @@ def _extras() -> dict[int, list[bytes]]:
 
 
 def test_the_compiled_steady_loop_sends_the_python_steps_bytes_rows_and_counters(tmp_path: Path) -> None:
-    runs = []
+    runs = []; hs = []
     for name, compiled in (("compiled", True), ("python", False)):
         core, tr, log, stop, th, out, python_steps = _serve(tmp_path, name, compiled)
         ap = ScriptedAutopilot(tr.port, _extras())
@@ -217,14 +217,15 @@ def test_a_second_client_is_refused_while_the_compiled_loop_serves_the_first(tmp
 def test_behind_a_companion_gate_the_compiled_loop_steps_as_the_python_steps_and_never_past_the_lag(
         tmp_path: Path) -> None:
     """PX4's chain: the simulator keeps within the gate's lag of the companion's stamps (CompanionGate). A
-    scripted autopilot answers every step and stamps each answered step's time, except for a stretch of
+    scripted autopilot answers every step and stamps each answered step's time, except for four stretches of
     steps with no stamps (a hold, then the gate's release), and one datagram that is no stamp. Both paths send
     the same bytes and count the stray; before the stretch no HIL_SENSOR is ever more than lag + one step
-    past the newest stamp sent before it. The compiled loop reads the stamps itself: Python steps only where
-    a hold ends (its wait is Python's)."""
+    past the newest stamp sent before it. The compiled loop reads the stamps and holds itself: Python steps
+    none of it but the first."""
     from bridge.mavlink.sim_server import CompanionGate
 
-    lag_us, quiet = 5000, range(200, 240)
+    lag_us, stretches = 5000, (range(200, 240), range(300, 320), range(400, 420), range(500, 520))
+    quiet = set().union(*stretches)
     runs = []
     for name, compiled in (("compiled", True), ("python", False)):
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
@@ -267,12 +268,13 @@ def test_behind_a_companion_gate_the_compiled_loop_steps_as_the_python_steps_and
     assert rx_c == rx_p and t_c == t_p and log_c == log_p and hil_c == hil_p and link_c == link_p
     assert bad_c == bad_p == 1
     for times, newest in ((t_c, new_c), (t_p, new_p)):
-        for k in range(1, quiet.start):  # (step 0's sensor precedes every stamp)
+        for k in range(1, stretches[0].start):  # (step 0's sensor precedes every stamp)
             assert times[k] <= newest[k] + lag_us + 1000, (k, times[k], newest[k])
-    assert holds_c >= 1 and holds_p >= 1  # the quiet stretch held the simulator until the gate let go
+    assert holds_c >= 4 and holds_p >= 4  # each quiet stretch held the simulator until the gate let go
     if JIT_ENABLED:
-        # (the first step, and the one after each hold: before the loop read the stamps, 42 with 23 holds)
-        assert py_c <= holds_c + 5, (py_c, holds_c)
+        # (the first step and those a due stream the loop does not pack makes Python's, 6 here; where the
+        # loop left the gate to Python: 6 + one after each hold, and each step of a released gate)
+        assert py_c <= 8, (py_c, holds_c)
 
 
 @pytest.mark.parametrize("hostile", ["time_usec near 2**64", "a gate stamp near 2**63"])
@@ -282,7 +284,7 @@ def test_a_hostile_clock_value_leaves_the_compiled_loop_serving_as_the_python_st
     the simulator serves every step on both paths, and sends the same bytes."""
     from bridge.mavlink.sim_server import CompanionGate
 
-    runs = []
+    runs = []; hs = []
     for name, compiled in (("compiled", True), ("python", False)):
         gate = None
         if hostile.startswith("a gate"):

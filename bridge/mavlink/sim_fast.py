@@ -20,9 +20,10 @@ returns to Python only when something is not the steady step:
   (``stop`` is Python's), no answer came, a client knocks on the listener,
   the socket failed or closed, a send was short, the vehicle crashed, the
   truth block is full, or the noise buffers need drawing (numpy's generators);
-- the companion gate holds (``sim_server.CompanionGate``, PX4's chain: its
-  wait is Python's). The loop reads the gate's stamps itself, when and as
-  ``CompanionGate.holding`` reads them before each step of the Python path.
+
+Behind a companion gate (``sim_server.CompanionGate``, PX4's chain) the loop
+reads the gate's stamps and waits while it holds, as ``CompanionGate.holding``
+and ``wait`` do before each step of the Python path.
 
 Nothing is decided differently: every check comes before the step changes
 anything, and the step is ``step_on_answer``'s operation for operation (the
@@ -51,14 +52,14 @@ from sim.jit import JIT_ENABLED, kernel, refresh_cache_on_change
 
 __all__ = ["SteadyLoop", "steady_loop", "CARRY_ON", "R_SLICE", "R_LIMIT", "R_TIMEOUT", "R_INTERRUPTED", "R_UNTAKEN",
            "R_RECV_END", "R_SEND_SHORT", "R_CRASHED", "R_BLOCK_FULL", "R_LISTENER", "R_STOP_CHECK",
-           "R_NOISE", "R_GATE", "GATE_MAX_LAG_US"]
+           "R_NOISE", "GATE_MAX_LAG_US"]
 
 # Why steady_loop returned.
 (R_SLICE, R_LIMIT, R_TIMEOUT, R_INTERRUPTED, R_UNTAKEN, R_RECV_END, R_SEND_SHORT, R_CRASHED, R_BLOCK_FULL,
- R_LISTENER, R_STOP_CHECK, R_NOISE, R_GATE) = range(13)
+ R_LISTENER, R_STOP_CHECK, R_NOISE) = range(12)
 # after these the caller checks what it checks before a step and calls again (the rest: its general loop's,
 # or R_UNTAKEN's answer to its Python step)
-CARRY_ON = (R_BLOCK_FULL, R_CRASHED, R_SEND_SHORT, R_INTERRUPTED, R_STOP_CHECK, R_NOISE, R_GATE)
+CARRY_ON = (R_BLOCK_FULL, R_CRASHED, R_SEND_SHORT, R_INTERRUPTED, R_STOP_CHECK, R_NOISE)
 GATE_MAX_LAG_US = 2**62  # the loop's int64 gate arithmetic (t - lag) holds lags up to this
 
 # I: the loop's integer state (in and out) and, from C_STEPS on, the counters it adds (folded, then zeroed).
@@ -66,12 +67,13 @@ GATE_MAX_LAG_US = 2**62  # the loop's int64 gate arithmetic (t - lag) holds lags
  I_MATCH_TIME, I_N, I_STEP_US, I_PHYS_US, I_W_DRAWS, I_S_DRAWS, I_EPOCH, I_ROWS, I_LOG, I_CRASHED, I_N_KEYS, I_RX_N,
  I_RESULT, I_ERRNO, I_TX_SIZE, I_T0_PENDING, I_GATE_FD, I_GATE_HAS, I_GATE_LATEST, I_GATE_LAG,
  C_STEPS, C_ACTUATORS, C_NAN, C_CLAMPED, C_DISARMED, C_SENSOR, C_GPS, C_HSQ, C_RPM, C_ESC, C_ODOM, C_FRAMES_OUT,
- C_BYTES_OUT, C_FRAMES_IN, C_BYTES_IN, C_CRC_BYTES, C_DROPS, C_RECEIVED, C_SENT, C_ANSWERED, C_GATE_BAD) = range(52)
-I_SIZE = 52
+ C_BYTES_OUT, C_FRAMES_IN, C_BYTES_IN, C_CRC_BYTES, C_DROPS, C_RECEIVED, C_SENT, C_ANSWERED, C_GATE_BAD,
+ C_GATE_HOLDS) = range(53)
+I_SIZE = 53
 # T: wall-clock state (monotonic seconds) and the timing sums it adds; the companion gate's clocks and bounds.
 (T_SLICE_END, T_STOP_BY, T_SENT, T_COMPUTE, T_WAIT, T_OVERLAPPED, T_GATE_DRAINED, T_GATE_LAST, T_GATE_RELEASE,
- T_GATE_READ) = range(10)
-T_SIZE = 10
+ T_GATE_READ, T_GATE_WAIT, T_GATE_HOLD_S) = range(12)
+T_SIZE = 12
 # S rows: the interval streams in hil.STREAM_IDS order: the kernel's KIND (-1: not packed here), interval, next due.
 MAX_KEYS = 8  # (system, component) senders whose sequence numbers it follows
 
@@ -115,10 +117,10 @@ def _now(ts):
 
 
 def steady_loop(I, T, rx, pfd, ts, S, keys, lastu, idle, P, tx, pay, f4, u4, SST, H, plan, controls, head,
-                block, D, speed_loop, gbuf):
+                block, D, speed_loop, gbuf, gpfd):
     """Steady lockstep steps until one needs Python (module docstring); the reason (R_*). ``P``:
-    plant_advance's arrays (PackedPlant.args); ``block``: truth rows, filled from I[I_ROWS] on; ``gbuf``: the
-    gate's receive buffer (CompanionGate._drain's 64 bytes)."""
+    plant_advance's arrays (PackedPlant.args); ``block``: truth rows, filled from I[I_ROWS] on; ``gbuf``, ``gpfd``:
+    the gate's receive buffer (CompanionGate._drain's 64 bytes) and pollfd."""
     fd = I[I_FD]
     n = I[I_N]
     step_us = I[I_STEP_US]
@@ -137,7 +139,7 @@ def steady_loop(I, T, rx, pfd, ts, S, keys, lastu, idle, P, tx, pay, f4, u4, SST
         if t >= I[I_T_END]:
             return R_LIMIT
         # the companion gate: CompanionGate.holding, as before every step of the Python path (its stamps read
-        # past the lag or when due a read); while it holds, Python waits
+        # past the lag or when due a read); while it holds, its wait, then the checks again
         if I[I_GATE_FD] >= 0:
             lim = t - I[I_GATE_LAG]  # (t - latest <= lag without an int64 overflow for any stamp)
             if not (I[I_GATE_HAS] != 0 and I[I_GATE_LATEST] >= lim and now - T[T_GATE_DRAINED] < T[T_GATE_READ]):
@@ -154,9 +156,23 @@ def steady_loop(I, T, rx, pfd, ts, S, keys, lastu, idle, P, tx, pay, f4, u4, SST
                         I[I_GATE_LATEST] = stamp
                     I[I_GATE_HAS] = 1
                     T[T_GATE_LAST] = _now(ts)
-                if (I[I_GATE_HAS] != 0 and I[I_GATE_LATEST] < lim
-                        and _now(ts) - T[T_GATE_LAST] < T[T_GATE_RELEASE]):
-                    return R_GATE
+                t_hold = _now(ts)
+                if I[I_GATE_HAS] != 0 and I[I_GATE_LATEST] < lim and t_hold - T[T_GATE_LAST] < T[T_GATE_RELEASE]:
+                    wait_ms = int(min(T[T_GATE_WAIT], T[T_STOP_BY] - t_hold) * 1000.0)
+                    if wait_ms <= 0:
+                        return R_STOP_CHECK  # (the stop bound within a millisecond: Python's check, then on)
+                    gpfd[0] = I[I_GATE_FD]
+                    gpfd[1] = _POLLIN
+                    r = _poll(gpfd.ctypes.data, 1, wait_ms)
+                    I[C_GATE_HOLDS] += 1
+                    held = _now(ts) - t_hold
+                    T[T_GATE_HOLD_S] += held
+                    T[T_WAIT] -= held  # (the next answer's wait counts from the send: PX4's part only)
+                    if r < 0:
+                        I[I_ERRNO] = _load_i32(_errno_location())
+                        if I[I_ERRNO] == _EINTR:
+                            return R_INTERRUPTED  # (Python runs its handler, the caller checks stop, then on)
+                    continue
         if I[I_LOG] != 0 and I[I_ROWS] >= block.shape[0]:
             return R_BLOCK_FULL
         # the noise buffers refilled (CompiledPlant.ensure_noise) before the answer: nothing else draws from
@@ -374,6 +390,7 @@ class SteadyLoop:
         self.T[T_SLICE_END] = -np.inf
         self.I[I_GATE_FD] = -1
         self.gbuf = np.zeros(64, dtype=np.uint8)
+        self.gpfd = np.zeros(2, dtype=np.int32)
         self._call(np.zeros(0, dtype=np.uint8))
 
     def _call(self, rx: np.ndarray) -> int:
@@ -381,7 +398,7 @@ class SteadyLoop:
         return int(steady_loop(self.I, self.T, rx, self.pfd, self.ts, self.S, self.keys, self.lastu,
                                float(plant.sim._idle), plant._args, lean.tx, lean.pay, lean.f4, lean.u4, lean.SST,
                                lean.H, self.plan, lean.controls, lean.head, self.block, self.D, self.speed_loop,
-                               self.gbuf))
+                               self.gbuf, self.gpfd))
 
     def usable(self) -> bool:
         """Whether the state allows the loop now: what ``step_on_answer`` would otherwise take in Python."""
@@ -402,7 +419,7 @@ class SteadyLoop:
             gate: Any = None) -> int:
         """Steps until one needs Python; the reason (R_*). ``buf``: the caller's receive buffer (R_UNTAKEN:
         the answer is in ``buf[:rx_n]``); times on time.monotonic's clock; ``t_end_us``: the simulator time
-        to stop at (the duration); ``gate``: the run's CompanionGate (R_GATE: it holds), or None."""
+        to stop at (the duration); ``gate``: the run's CompanionGate, or None."""
         core, plant, lean, I, T = self.core, self.plant, self.lean, self.I, self.T
         if buf is not self._rx:
             self._rx, self._rx_u8 = buf, np.frombuffer(buf, dtype=np.uint8)
@@ -434,14 +451,16 @@ class SteadyLoop:
             I[I_GATE_FD], I[I_GATE_LAG] = gate.sock.fileno(), gate.lag_us
             I[I_GATE_HAS], I[I_GATE_LATEST] = (0, 0) if gate.latest_us is None else (1, gate.latest_us)
             T[T_GATE_DRAINED], T[T_GATE_LAST] = gate._drained_at, gate._last_wall
-            T[T_GATE_RELEASE], T[T_GATE_READ] = gate.release_s, gate.read_s
-        T[T_COMPUTE] = T[T_WAIT] = T[T_OVERLAPPED] = 0.0
+            T[T_GATE_RELEASE], T[T_GATE_READ], T[T_GATE_WAIT] = gate.release_s, gate.read_s, gate.hold_wait_s
+        T[T_COMPUTE] = T[T_WAIT] = T[T_OVERLAPPED] = T[T_GATE_HOLD_S] = 0.0
         code = R_INTERRUPTED  # what the kernel's state says when a signal handler raises on its way back
         try:
             code = self._call(self._rx_u8)
         finally:  # the steps it took, into the Python objects, even then (its plant already moved on)
-            if gate is not None:  # what its reads changed
+            if gate is not None:  # what its reads and holds changed
                 gate.bad_datagrams += int(I[C_GATE_BAD])
+                gate.holds += int(I[C_GATE_HOLDS])
+                gate.hold_s += float(T[T_GATE_HOLD_S])
                 if I[I_GATE_HAS]:
                     gate.latest_us = int(I[I_GATE_LATEST])
                 gate._drained_at, gate._last_wall = float(T[T_GATE_DRAINED]), float(T[T_GATE_LAST])

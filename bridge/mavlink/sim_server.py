@@ -65,15 +65,15 @@ step's sensors sent: the whole critical path but the kernel's wake-up.
 
 The compiled steady loop (``quadlink sim``; ``serve_hil(compiled_steady=True)``
 on a compiled plant, with the compiled truth log or none; behind a companion
-gate too, whose stamps it reads as ``CompanionGate.holding`` does):
+gate too, reading its stamps and holding as ``CompanionGate.holding`` and
+``wait`` do):
 the fast path's steps run inside one compiled call (``sim_fast.steady_loop``:
 the wait, the receive, the decode, the step, the frames, the send and the
 truth row, on libc's socket calls), which comes back here only for what is
 not the steady step (that answer then goes to ``step_on_answer``), a client
-knocking on the listener (it watches it, so its slice is ``_STEADY_SLICE_S``),
-``stop``'s 50 ms bound, or the gate holding (the wait is here). The same
-bytes, rows and counters (tests/test_sim_steady_loop.py), and no Python in a
-steady step.
+knocking on the listener (it watches it, so its slice is ``_STEADY_SLICE_S``)
+or ``stop``'s 50 ms bound. The same bytes, rows and counters
+(tests/test_sim_steady_loop.py), and no Python in a steady step.
 
 ``--hil`` listens on 127.0.0.1 unless another address is given; a
 non-loopback one prints a warning on stderr.
@@ -227,7 +227,8 @@ class CompanionGate:
         self.sock.bind((host, port))
         self.sock.setblocking(False)
         self.lag_us, self.release_s = int(lag_us), float(release_s)
-        self.read_s = _GATE_READ_S  # (sim_fast's loop reads the stamps as holding() does: these fields)
+        self.read_s = _GATE_READ_S  # (sim_fast's loop reads the stamps and holds as holding() and wait() do)
+        self.hold_wait_s = 0.002  # serve_hil's wait while it holds
         self.latest_us: int | None = None
         self._last_wall = 0.0  # when the latest stamp was read (at most _GATE_READ_S after it came)
         self._drained_at = 0.0
@@ -391,7 +392,7 @@ def serve_hil(
             answered += 1
             t_sent = None
         if ready and gate is not None and gate.holding(sim.t_us):
-            gate.wait(0.002)
+            gate.wait(gate.hold_wait_s)
             continue
         step_pacer = boot_pacer if (core.config.lockstep and not core.actuator_seen) else pacer
         if ready and step_pacer.wait_s() == 0.0:
@@ -416,10 +417,11 @@ def serve_hil(
                 while True:
                     if (stop() or (duration_us is not None and sim.t_us - t_start >= duration_us)
                             or core.safing or not fast_ready()
-                            or (not flag_warned and statistics.autopilot_lockstep_flag is False)
-                            or (gate is not None and gate.holding(sim.t_us))):
+                            or (not flag_warned and statistics.autopilot_lockstep_flag is False)):
                         break
                     compiled = steady is not None and steady.usable() and gate_fits
+                    if not compiled and gate is not None and gate.holding(sim.t_us):
+                        break  # (the compiled loop asks the gate itself, and waits while it holds)
                     if t_sent >= (steady_end if compiled else slice_end):
                         break
                     if compiled:
