@@ -168,6 +168,7 @@ from sim.frames import wrap_angle
 from sim.params import VehicleParams
 
 from . import units
+from .battery_kernel import consumed_mah
 from .core import (MAVLINK_MSG_ID_ESC_STATUS, MAVLink_esc_status_message, MavlinkConnection, MavlinkLocalError,
                    SigningConfig, mavlink2)
 from .estimator import EstimatorConfig, StateEstimate, estimate_finite, make_estimator
@@ -1089,9 +1090,9 @@ class MockAutopilot:
         self._hil_out.append(self.hil.send_payload(_ID_HIL_ACTUATOR_CONTROLS, _HIL_ACTUATOR_CONTROLS.crc_extra,
                                                    head + _HIL_AC_TAIL[mode], "HIL_ACTUATOR_CONTROLS"))
         self.statistics.actuator_out += 1
-        # consumed charge over the vehicle time since the last step (A * s -> mAh), whatever the step
-        if self._battery_t_us is not None and 0 < t - self._battery_t_us <= 100_000:
-            self._battery_mah += self._battery_a * (t - self._battery_t_us) * 1e-6 / 3.6
+        # consumed charge over the vehicle time since the last step, whatever the step
+        bt = self._battery_t_us
+        self._battery_mah = consumed_mah(self._battery_mah, self._battery_a, t, -1 if bt is None else bt)
         self._battery_t_us = t
 
     def _controller_fault(self, t: int) -> np.ndarray | None:

@@ -60,6 +60,7 @@ from sim.exact_math import fma as _fma
 from sim.exact_math import hypot as _hypot
 from sim.jit import JIT_ENABLED, kernel, refresh_cache_on_change
 
+from .battery_kernel import consumed_mah
 from .core import MAVLink_esc_status_message, mavlink2 as m
 from .wire_kernel import crc_x25, frame_in_place, get_f32, get_uint, put_f32, put_uint
 
@@ -948,8 +949,7 @@ class FastPath:
         ap._hil_out.append(frame.tobytes())
         ap.statistics.actuator_out += 1
         bt = ap._battery_t_us
-        if bt is not None and 0 < t - bt <= 100_000:
-            ap._battery_mah += ap._battery_a * (t - bt) * 1e-6 / 3.6
+        ap._battery_mah = consumed_mah(ap._battery_mah, ap._battery_a, t, -1 if bt is None else bt)
         ap._battery_t_us = t
 
     def _decline_hil(self) -> bool:
