@@ -43,6 +43,8 @@ E0 = 1500  # the vehicle flies offboard in lockstep from about step 1400
 STEPS = 2600
 RECONNECT_AT = E0 + 600  # (in the offboard flight: the compiled loop sees the simulator's end)
 TIMEOUT_S = 20.0
+FLOOD = 100  # datagrams from a foreign address at one step (300 overflowed the socket buffer of the general
+# loop, slower to drain them: the setpoint behind them was lost)
 # host-time statistics (how long the autopilot waited) and state (host clock readings): not the same twice
 _TIMING = {"companion_wait_total_us", "companion_wait_max_us"}
 _HOST_TIMES = ("_boot_host_us", "_host_us", "_next_heartbeat_us", "_next_idle_status_us", "_pending_host_us",
@@ -193,13 +195,17 @@ def _fly(loop: bool, plant_bug: bool = False, events: bool = True, **config: Any
             elif what == "nan":
                 grams.insert(0, _setpoint(forger, core_t[0], (float("nan"), 0.0, 0.0, 0.6)))
             elif what == "foreign":
-                stranger_sock.sendto(_setpoint(forger, core_t[0], (0.0, 0.0, 0.0, 0.6)), ap_addr)
+                for _ in range(FLOOD):  # a flood from a foreign address: dropped and counted, never answered
+                    stranger_sock.sendto(_setpoint(forger, core_t[0], (0.0, 0.0, 0.0, 0.6)), ap_addr)
+            # commands before the step's setpoint: after it they would race the simulator's next chunk (which
+            # of the two the autopilot reads first is the machine's timing: its COMMAND_ACK then falls before
+            # or after that step's streams)
             elif what == "hold":
-                grams.append(_command(forger, m.MAV_CMD_DO_SET_MODE, 1, 4, 3))  # AUTO.LOITER
+                grams.insert(0, _command(forger, m.MAV_CMD_DO_SET_MODE, 1, 4, 3))  # AUTO.LOITER
             elif what == "offboard":
-                grams.append(_command(forger, m.MAV_CMD_DO_SET_MODE, 1, 6))
+                grams.insert(0, _command(forger, m.MAV_CMD_DO_SET_MODE, 1, 6))
             elif what == "disarm":
-                grams.append(_command(forger, m.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196))
+                grams.insert(0, _command(forger, m.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196))
             elif what == "signal":
                 signal.pthread_kill(th.ident, signal.SIGUSR1)  # (its poll returns EINTR)
             for g in grams:
@@ -208,34 +214,38 @@ def _fly(loop: bool, plant_bug: bool = False, events: bool = True, **config: Any
         core_t = [0]  # the ODOMETRY time the companion last saw (for the scripted setpoints' stamps)
         mon = MavlinkConnection(255, 0)
         api_done: set[int] = set()
+
+        def to_companion(data: bytes) -> None:
+            nonlocal muted
+            now_v = hil.sim.t_us
+            to_comp.append(data)
+            if muted:
+                return
+            mon.receive_data(data)
+            for msg in mon.events():
+                if msg.get_type() == "ODOMETRY":
+                    core_t[0] = msg.time_usec
+            comp.receive_data(data, now_v)
+            what = ""
+            if steps in api_events and steps not in api_done:
+                what = api_events[steps]
+                api_done.add(steps)
+                if what == "mute":
+                    muted = True
+                    return
+            t = comp.get_timer()
+            if t is not None and t <= now_v:
+                comp.handle_timer(now_v)
+            comp_out(now_v, what)
+
         while True:
             ready = p.poll(200)
             assert time.monotonic() < deadline, f"stalled after {steps} steps"
             if steps >= STEPS and hil.ready_to_step():
                 break
             for fd, _ev in ready:
-                now_v = hil.sim.t_us
                 if fd == usock.fileno():
-                    data, _addr = usock.recvfrom(65536)
-                    to_comp.append(data)
-                    if muted:
-                        continue
-                    mon.receive_data(data)
-                    for msg in mon.events():
-                        if msg.get_type() == "ODOMETRY":
-                            core_t[0] = msg.time_usec
-                    comp.receive_data(data, now_v)
-                    what = ""
-                    if steps in api_events and steps not in api_done:
-                        what = api_events[steps]
-                        api_done.add(steps)
-                        if what == "mute":
-                            muted = True
-                            continue
-                    t = comp.get_timer()
-                    if t is not None and t <= now_v:
-                        comp.handle_timer(now_v)
-                    comp_out(now_v, what)
+                    to_companion(usock.recvfrom(65536)[0])
                     continue
                 data = sock.recv(65536)
                 assert data, "the autopilot closed the HIL link"
@@ -254,6 +264,17 @@ def _fly(loop: bool, plant_bug: bool = False, events: bool = True, **config: Any
                     p.register(sock.fileno(), select.POLLIN)
                     hil.on_connect()
                     break
+                # what the autopilot sent the companion for this step (before its answer, which let the step
+                # go), read before the step: when the autopilot does not wait for the companion (disarmed, in
+                # HOLD), the companion still sees every step's datagrams at that step, whatever the timing
+                usock.setblocking(False)
+                try:
+                    while True:
+                        to_companion(usock.recvfrom(65536)[0])
+                except BlockingIOError:
+                    pass
+                finally:
+                    usock.setblocking(True)
                 hil.step()
                 steps += 1
                 now_v = hil.sim.t_us
@@ -320,13 +341,16 @@ def test_the_compiled_loop_sends_and_counts_exactly_what_the_general_loop_does()
         st, core = r["stats"]["autopilot"], r["core"]
         assert st["companion_timeouts"] == 1 and st["disarms"] == 1, st
         assert st["untrusted_dropped"] >= 1 and st["rejected_non_finite"] >= 1
-        assert r["stats"]["udp"]["mavlink0"]["foreign_datagrams"] == 1
+        assert r["stats"]["udp"]["mavlink0"]["foreign_datagrams"] == FLOOD
         assert core.hil.statistics.bad_crc >= 1 and core.hil.statistics.garbage_bytes > 0
         assert not core.armed and r["connects"] == 2  # (the simulator came back)
     # the loop flew most of the offboard flight, and returned for each kind of event
     reasons = dict(zip(apl.REASONS, lp.reasons))
     assert lp.steps > 500, (lp.steps, reasons)
-    assert reasons["untaken_hil"] >= 4 and reasons["untaken_api"] >= 3 and reasons["foreign"] == 1, reasons
+    assert reasons["untaken_hil"] >= 4 and reasons["untaken_api"] >= 3, reasons
+    # the flood, dropped in the loop (a return each cost ~33 us of Python): all of it, unless a timer or the
+    # slice ended a call among its datagrams
+    assert lp.foreign >= FLOOD // 2 and lp.calls < 200, (lp.foreign, lp.calls, reasons)
     assert reasons["recv_end"] >= 1, reasons  # the simulator's end, seen in the loop, left to the general loop
     # (the signals: whether one lands in the loop's poll or in Python is the machine's timing; either way the
     # bytes below are the same)

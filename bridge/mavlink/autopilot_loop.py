@@ -22,13 +22,14 @@ returns to Python when:
   datagram while it waits for the simulator, ...): the bytes, unchanged, go
   to ``receive_hil`` / ``receive_mavlink`` as the general loop would give
   them (``R_UNTAKEN_HIL`` / ``R_UNTAKEN_API``);
-- a datagram from an address other than the link's remote (counted as the
-  general loop counts it: ``foreign_datagrams``, dropped);
 - the core's next timer (``get_timer``, computed here as it computes it) is
   reached, 50 ms have passed (``stop`` is Python's), poll waited in vain or
   was interrupted (a signal), both sockets are ready at once (the general
   loop's order is then Python's), a socket reports an error or hang-up, a
   receive fails or ends, a send to the simulator is short.
+
+A datagram from an address other than the link's remote is dropped and
+counted in the loop, as ``UdpLink.read_one`` drops it (``foreign_datagrams``).
 
 Every check comes before any change (the kernels' own rule, and the loop's
 own checks before the kernels run), so the state folded back is the state
@@ -58,10 +59,10 @@ __all__ = ["AutopilotLoop", "steady_loop", "make_loop"]
 
 # Why steady_loop returned.
 (R_SLICE, R_TIMER, R_TIMEOUT, R_INTERRUPTED, R_POLL_ERR, R_BOTH, R_HIL_EVENT, R_API_EVENT, R_NOTHING, R_RECV_END,
- R_UNTAKEN_HIL, R_UNTAKEN_API, R_FOREIGN, R_SEND_SHORT, R_BUG) = range(15)
+ R_UNTAKEN_HIL, R_UNTAKEN_API, R_SEND_SHORT, R_BUG) = range(14)
 _PYTHON_POLLS = frozenset((R_POLL_ERR, R_BOTH, R_HIL_EVENT, R_API_EVENT, R_RECV_END))  # (the general loop then polls)
 REASONS = ("slice", "timer", "timeout", "interrupted", "poll_error", "both", "hil_event", "api_event", "nothing",
-           "recv_end", "untaken_hil", "untaken_api", "foreign", "send_short", "bug")
+           "recv_end", "untaken_hil", "untaken_api", "send_short", "bug")
 
 # L (int64): the loop's state (in and out), then, from C_CHUNKS on, the counters it adds (folded, then zeroed)
 (L_HFD, L_UFD, L_PHASE, L_SLICE_END, L_NEXT_HB, L_IDLE_T, L_IDLE_IV, L_LAST_CYCLE, L_WAIT_START, L_WAIT_DEADLINE,
@@ -85,9 +86,11 @@ from .libc_kernel import POLLIN as _POLLIN
 _RECV = 65536
 
 if JIT_ENABLED:
+    from .battery_kernel import consumed_mah
     from .wire_kernel import get_uint
 
     refresh_cache_on_change(__file__, ("bridge/mavlink/autopilot_fast.py", "bridge/mavlink/wire_kernel.py",
+                                       "bridge/mavlink/battery_kernel.py",
                                        "bridge/mavlink/libc_kernel.py",
                                        "controllers/px4_mixer_kernel.py", "sim/exact_math.py"))
     from .libc_kernel import clock_gettime as _clock_gettime
@@ -268,10 +271,14 @@ def steady_loop(L, F, I, W, S, est16, u, tx, otail, f4, u4, sc, J, C, M, tx2, rx
             for k in range(2, 8):
                 if addr[k] != raddr[k]:
                     same = False
-            if not same:
+            if not same:  # UdpLink.read_one's drop (a flood costs the loop a receive each, not a return)
                 L[C_FOREIGN] += 1
                 L[C_FOREIGN_BYTES] += got
-                return R_FOREIGN
+                now = _now_us(ts)
+                if now >= _timer(L):  # (the general loop's timer check after the event, as below)
+                    L[L_TIMER_NOW] = now
+                    return R_TIMER
+                continue
             L[C_API_RECV] += got
             L[L_RX_N] = got
             now = _now_us(ts)
@@ -307,9 +314,7 @@ def steady_loop(L, F, I, W, S, est16, u, tx, otail, f4, u4, sc, J, C, M, tx2, rx
             hs = (J[apf.J_HIL_SEQ] + 1) & 0xFF
             J[apf.J_HIL_SEQ] = hs
             I[apf.I_HIL_SEQ] = hs
-            bt = L[L_BT]
-            if bt >= 0 and 0 < t - bt <= 100_000:
-                F[F_MAH] += F[F_BAT_A] * np.float64(t - bt) * 1e-6 / 3.6
+            F[F_MAH] = consumed_mah(F[F_MAH], F[F_BAT_A], t, L[L_BT])
             L[L_BT] = t
             # send_out: HIL_ACTUATOR_CONTROLS to the simulator (HilClient.send: nothing queued)
             sent = _send(hfd, tx2.ctypes.data, size, _MSG_DONTWAIT)
@@ -391,6 +396,7 @@ class AutopilotLoop:
         self.off = False
         self.last = -1
         self.reasons = [0] * len(REASONS)
+        self.foreign = 0  # datagrams from other addresses than the link's remote it dropped
         # compile (or load numba's cache) now: a call that returns at once (its slice already over)
         fp = self.fp
         self.L[L_SLICE_END] = -1
@@ -545,8 +551,6 @@ class AutopilotLoop:
             send_out()
         elif code == R_SEND_SHORT:
             self._send_rest(self.fp.tx2[:int(L[L_SEND_N])].tobytes(), int(L[L_RESULT]), int(L[L_ERRNO]))
-        elif code == R_FOREIGN:
-            send_out()
         elif code == R_BUG:
             raise RuntimeError("autopilot_loop: the kernel stopped for streams the loop found it packs")
         self.last = code
@@ -695,5 +699,6 @@ class AutopilotLoop:
         lk.bytes_out += int(L[C_UDP_OUT])
         lk.dropped += int(L[C_UDP_DROPPED])
         lk.foreign_datagrams += int(L[C_FOREIGN])
+        self.foreign += int(L[C_FOREIGN])
         lk.foreign_bytes += int(L[C_FOREIGN_BYTES])
         L[C_CHUNKS:] = 0
