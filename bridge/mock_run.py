@@ -91,6 +91,14 @@ def _start(name: str, args: list[str], out: Path) -> subprocess.Popen:
                                 stdin=subprocess.DEVNULL, cwd=os.getcwd(), env=env, preexec_fn=die_with_parent)
 
 
+def _wait_ready(ready: Path, proc: subprocess.Popen, bound_s: float) -> None:
+    """Until the companion has written its ready file (``quadlink offboard --ready-file``), has exited (the
+    chain's checks then say why), or ``bound_s`` has passed."""
+    end = time.perf_counter() + bound_s
+    while not ready.exists() and proc.poll() is None and time.perf_counter() < end:
+        time.sleep(0.02)
+
+
 def _stop(p: subprocess.Popen, wait_s: float = 5.0, grace_s: float = 0.0) -> int | None:
     """Stop a program: let it exit by itself for ``grace_s``, then SIGINT, then (after ``wait_s``) SIGKILL."""
     if grace_s > 0 and p.poll() is None:
@@ -324,6 +332,19 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
             procs[f"proxy_{link}"] = _start(f"proxy_{link}", [
                 "proxy", str(resolved), "--link", link, "--listen", listen, "--forward", forward,
                 "--stats", str(out / f"proxy_{link}_stats.json")], out)
+        offboard_cmd = ["offboard", str(resolved), "--connect", comp_mav, "--airframe", airframe, "--interface",
+                        interface, "--rate", f"{control_rate_hz:g}", "--log", str(out / OFFBOARD_FILE), "--stats",
+                        str(out / "offboard_stats.json"), "--timeout", f"{bound:g}", *(offboard_args or [])]
+        if mode == "px4":
+            # PX4 does not wait for the companion: a companion still compiling its kernels (a cold cache,
+            # a changed file) while the simulator and PX4 boot, take off and time out missed the flight
+            # (the simulator's 130 s of vehicle time went by in 7.5 s). So the companion first, then the rest
+            # once it is ready.
+            ready = out / "offboard.ready"
+            ready.unlink(missing_ok=True)
+            procs["offboard"] = _start("offboard", [*offboard_cmd, "--ready-file", str(ready)], out)
+            _wait_ready(ready, procs["offboard"], bound)
+            ready.unlink(missing_ok=True)
         # the simulator stops by itself SIM_MARGIN_S of vehicle time past the flight (boot, landing and
         # failsafes take at most ~35 s): a chain whose parent stalls cannot fill the disk
         procs["sim"] = _start("sim", ["sim", str(resolved), "--hil", sim_hil, *sim_args,
@@ -335,11 +356,8 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
                                                       "--seed", str(scenario.seed), "--quiet",
                                                       "--stats", str(out / "autopilot_stats.json"),
                                                       *autopilot_args], out)
-        procs["offboard"] = _start("offboard", ["offboard", str(resolved), "--connect", comp_mav, "--airframe",
-                                                airframe, "--interface", interface, "--rate", f"{control_rate_hz:g}",
-                                                "--log", str(out / OFFBOARD_FILE), "--stats",
-                                                str(out / "offboard_stats.json"), "--timeout", f"{bound:g}", *(offboard_args or [])],
-                                  out)
+        if "offboard" not in procs:
+            procs["offboard"] = _start("offboard", offboard_cmd, out)
         if px4 is not None:
             if pin_wanted and px4.lockstep:
                 # PX4 starts on the chain's CPU (its threads inherit it); the rest join it once flying

@@ -121,6 +121,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import select
 import signal
 import socket
@@ -1954,6 +1955,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                    help="override a scenario value (repeatable)")
     p.add_argument("--timeout", type=float, default=None, metavar="S", help="give up after S wall seconds")
+    p.add_argument("--ready-file", default=None, metavar="PATH",
+                   help="written once the companion is ready to serve (its kernels compiled or loaded): "
+                        "what a parent waits for before it starts the autopilot")
     p.add_argument("--gate", default=None, metavar="URL",
                    help="udp://127.0.0.1:PORT of the simulator's companion gate (quadlink sim --companion-gate)")
     p.add_argument("--log", default=None, metavar="PATH",
@@ -2097,6 +2101,10 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
         if args.gate:
             g = parse_endpoint(args.gate, 0)
             gate = (g.host, g.port)
+        if args.ready_file:
+            from pathlib import Path
+
+            Path(args.ready_file).write_text(f"{os.getpid()}\n")
         cpu0 = time.process_time()
         phase = serve_offboard(core, (ep.host, ep.port),
                                stop=lambda: stop_flag.is_set() or (stop is not None and stop()),
