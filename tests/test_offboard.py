@@ -183,6 +183,26 @@ def test_telemetry_is_requested_at_the_control_rate():
     assert m.MAVLINK_MSG_ID_EXTENDED_SYS_STATE in req and m.MAVLINK_MSG_ID_SYS_STATUS in req
 
 
+def test_the_onboard_streams_the_companion_does_not_read_are_turned_off_after_its_own_requests():
+    """PX4's onboard link streams ~25 messages by default; the companion reads a few. Once its own requests
+    are answered it asks (interval -1, unacknowledged) for the rest to stop, all together with one answer:
+    never the messages it reads, nor HEARTBEAT."""
+    from bridge.mavlink.offboard import _UNREAD_STREAMS
+
+    read = {m.MAVLINK_MSG_ID_HEARTBEAT, m.MAVLINK_MSG_ID_ODOMETRY, m.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+            m.MAVLINK_MSG_ID_SYS_STATUS, MAVLINK_MSG_ID_ESC_STATUS, m.MAVLINK_MSG_ID_COMMAND_ACK,
+            m.MAVLINK_MSG_ID_STATUSTEXT, m.MAVLINK_MSG_ID_TIMESYNC, m.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN}
+    assert len(_UNREAD_STREAMS) >= 20 and not read & set(_UNREAD_STREAMS)
+    for quiet in (True, False):
+        f = FakePx4(quiet_unread_streams=quiet)
+        f.configured()
+        f.tick(100_000)  # (queued: with the next answer, or 100 ms later)
+        off = [int(c.param1) for c in f.commands()
+               if c.command == m.MAV_CMD_SET_MESSAGE_INTERVAL and c.param2 == -1.0]
+        assert off == (list(_UNREAD_STREAMS) if quiet else []), off
+        assert f.comp.phase == "wait_ready"
+
+
 def test_an_unanswered_command_is_retried_three_times_then_given_up():
     """A command is sent four times (0.5 s apart); a required stream's request unanswered so, on the
     ground, starts over ``attempts`` (3) more times before the companion gives up: a bursty link can

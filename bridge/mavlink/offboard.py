@@ -144,7 +144,7 @@ from sim.jit import JIT_ENABLED, kernel, refresh_cache_on_change
 from sim.params import VehicleParams
 
 from . import units
-from .core import MAVLINK_MSG_ID_ESC_STATUS, MAVLink_esc_status_message, MavlinkConnection, SigningConfig, mavlink2
+from .core import MAVLINK_MSG_ID_ESC_INFO, MAVLINK_MSG_ID_ESC_STATUS, MAVLink_esc_status_message, MavlinkConnection, SigningConfig, mavlink2
 from .wire_kernel import HEADER_LEN, crc_ok, frame_in_place, get_f32, get_uint, put_f32, put_uint
 
 m = mavlink2
@@ -195,6 +195,14 @@ if (_SET_ACTUATOR_CONTROL_TARGET.unpacker.format, _SET_ATTITUDE_TARGET.unpacker.
 # the parser. Every other known id is only counted (and keeps the link alive), as _on_message does.
 _ACTED_ON = (m.MAVLINK_MSG_ID_HEARTBEAT, m.MAVLINK_MSG_ID_COMMAND_ACK, m.MAVLINK_MSG_ID_SYS_STATUS,
              m.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, m.MAVLINK_MSG_ID_TIMESYNC, m.MAVLINK_MSG_ID_STATUSTEXT)
+# What PX4's onboard link streams by default (v1.13.3 and v1.15.2 on the fixture, the mock's own) that the
+# companion does not read: turned off once it has asked for what it reads (OffboardConfig.quiet_unread_streams)
+_UNREAD_STREAMS = (MAVLINK_MSG_ID_ESC_INFO,) + tuple(getattr(m, f"MAVLINK_MSG_ID_{n}") for n in (
+    "ACTUATOR_CONTROL_TARGET", "ACTUATOR_OUTPUT_STATUS", "ALTITUDE", "ATTITUDE", "ATTITUDE_QUATERNION",
+    "ATTITUDE_TARGET", "BATTERY_STATUS", "ESTIMATOR_STATUS", "GLOBAL_POSITION_INT", "GPS_RAW_INT",
+    "HIGHRES_IMU", "HOME_POSITION", "LOCAL_POSITION_NED", "MISSION_CURRENT", "OPEN_DRONE_ID_LOCATION",
+    "OPEN_DRONE_ID_SYSTEM", "PING", "POSITION_TARGET_LOCAL_NED", "RAW_RPM", "SCALED_PRESSURE", "SERVO_OUTPUT_RAW",
+    "SYSTEM_TIME", "UTM_GLOBAL_POSITION", "VFR_HUD", "VIBRATION"))
 _MAX_FRAMES = 64  # frames per datagram the kernel takes (PX4's bursts are far fewer)
 # V columns of a decoded ODOMETRY: x, y, z, q[4], vx, vy, vz, rollspeed, pitchspeed, yawspeed, child_frame_id,
 # all of the first 13 finite (1.0 / 0.0). ESC_STATUS: rpm[4] as rad/s, index. EXTENDED_SYS_STATE: landed_state.
@@ -436,6 +444,9 @@ class OffboardConfig:
     # autopilot's GPS_GLOBAL_ORIGIN places its local frame in the world exactly
     prestream_s: float = 1.2  # > PX4's 1 s
     use_rotor_speeds: bool = True  # ask ESC_STATUS for the controller's rotor speeds
+    # after its own requests, ask the autopilot to stop the streams of PX4's onboard link it does not read
+    # (_UNREAD_STREAMS: ~25 by default, the autopilot's work and every datagram's wake-up here)
+    quiet_unread_streams: bool = True
     land: Literal["autopilot", "offboard"] = "autopilot"
     land_speed_m_s: float = 0.5  # our own descent (land = "offboard")
     command_timeout_us: int = 500_000
@@ -1281,9 +1292,19 @@ class OffboardCompanion:
         self._config_unanswered = 0
         self._next_interval(now_us)
 
+    def _quiet_unread_streams(self) -> None:
+        """SET_MESSAGE_INTERVAL -1 (off) for each of _UNREAD_STREAMS (ESC_STATUS too when not asked for),
+        queued together: a best effort, unacknowledged (an ACK names only the command, and none of them
+        matters to the flight), sent with the next answer, so a lockstep run stays deterministic."""
+        ids = list(_UNREAD_STREAMS) + ([] if self.config.use_rotor_speeds else [MAVLINK_MSG_ID_ESC_STATUS])
+        for i in ids:
+            self._send_command(m.MAV_CMD_SET_MESSAGE_INTERVAL, (float(i), -1.0), queue=True)
+
     def _next_interval(self, now_us: int) -> None:
         # one SET_MESSAGE_INTERVAL at a time: the ACK carries only the command id
         if not self._config_left:
+            if self.config.quiet_unread_streams:
+                self._quiet_unread_streams()
             self.phase = "wait_ready"
             return
         msg_id, iv, required = self._config_left[0]
