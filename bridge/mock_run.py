@@ -323,6 +323,7 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
         return (all(p.poll() is None for k, p in procs.items() if k != "offboard")
                 and (px4 is None or px4.alive))
 
+    ready, ready_wait_s = out / "offboard.ready", 0.0  # (--mode px4: the companion's, below)
     old_handlers: dict[int, Any] = {}
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGTERM, signal.SIGHUP):  # SIGINT arrives as KeyboardInterrupt
@@ -340,34 +341,38 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
             # a changed file) while the simulator and PX4 boot, take off and time out missed the flight
             # (the simulator's 130 s of vehicle time went by in 7.5 s). So the companion first, then the rest
             # once it is ready.
-            ready = out / "offboard.ready"
             ready.unlink(missing_ok=True)
             procs["offboard"] = _start("offboard", [*offboard_cmd, "--ready-file", str(ready)], out)
+            t_wait = time.perf_counter()
             _wait_ready(ready, procs["offboard"], bound)
+            ready_wait_s = time.perf_counter() - t_wait  # (the companion's --timeout runs from here on)
             ready.unlink(missing_ok=True)
-        # the simulator stops by itself SIM_MARGIN_S of vehicle time past the flight (boot, landing and
-        # failsafes take at most ~35 s): a chain whose parent stalls cannot fill the disk
-        procs["sim"] = _start("sim", ["sim", str(resolved), "--hil", sim_hil, *sim_args,
-                                      "--duration", f"{scenario.duration_s + SIM_MARGIN_S:g}",
-                                      "--log", str(out / TRUTH_FILE), "--stats", str(out / "sim_stats.json")], out)
-        if with_autopilot:
-            procs["autopilot"] = _start("autopilot", ["autopilot", "--hil", hil, "--mavlink", mav, "--scenario",
-                                                      str(resolved), "--airframe", airframe,
-                                                      "--seed", str(scenario.seed), "--quiet",
-                                                      "--stats", str(out / "autopilot_stats.json"),
-                                                      *autopilot_args], out)
-        if "offboard" not in procs:
-            procs["offboard"] = _start("offboard", offboard_cmd, out)
-        if px4 is not None:
-            if pin_wanted and px4.lockstep:
-                # PX4 starts on the chain's CPU (its threads inherit it); the rest join it once flying
-                chain_cpu = claim_cpu(cpu, prefer=idlest_first(idle0))
-            px4.start(chain_cpu.preexec(die_with_parent))
+        # (a companion gone already: nothing else starts, and the checks below say why)
+        if "offboard" not in procs or procs["offboard"].poll() is None:
+            # the simulator stops by itself SIM_MARGIN_S of vehicle time past the flight (boot, landing and
+            # failsafes take at most ~35 s): a chain whose parent stalls cannot fill the disk
+            procs["sim"] = _start("sim", ["sim", str(resolved), "--hil", sim_hil, *sim_args,
+                                          "--duration", f"{scenario.duration_s + SIM_MARGIN_S:g}",
+                                          "--log", str(out / TRUTH_FILE), "--stats", str(out / "sim_stats.json")],
+                                  out)
+            if with_autopilot:
+                procs["autopilot"] = _start("autopilot", ["autopilot", "--hil", hil, "--mavlink", mav, "--scenario",
+                                                          str(resolved), "--airframe", airframe,
+                                                          "--seed", str(scenario.seed), "--quiet",
+                                                          "--stats", str(out / "autopilot_stats.json"),
+                                                          *autopilot_args], out)
+            if "offboard" not in procs:
+                procs["offboard"] = _start("offboard", offboard_cmd, out)
+            if px4 is not None:
+                if pin_wanted and px4.lockstep:
+                    # PX4 starts on the chain's CPU (its threads inherit it); the rest join it once flying
+                    chain_cpu = claim_cpu(cpu, prefer=idlest_first(idle0))
+                px4.start(chain_cpu.preexec(die_with_parent))
         for name, pid in _chain(procs, px4):  # where they start (``pin`` records where they move)
             chain_cpu.observe(name, pid)
         off = procs["offboard"]
         while not _exited(off):
-            if time.perf_counter() - wall0 > bound + 10:
+            if time.perf_counter() - wall0 > bound + 10 + ready_wait_s:
                 status, error = "failed", f"the companion did not finish within {bound:.0f} s of wall time"
                 break
             _early(_gone())
@@ -425,6 +430,7 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
         finally:
             chain_cpu.release()  # whatever the stops raise (a second Ctrl-C), the CPU is free again
             bar.close()
+            ready.unlink(missing_ok=True)
     wall_s = time.perf_counter() - wall0
     # Each log is read once: the join, the summary and the report share these.
     truth, comp = _read_if_there(out / TRUTH_FILE), _read_if_there(out / OFFBOARD_FILE)

@@ -201,6 +201,12 @@ def test_the_onboard_streams_the_companion_does_not_read_are_turned_off_after_it
                if c.command == m.MAV_CMD_SET_MESSAGE_INTERVAL and c.param2 == -1.0]
         assert off == (list(_UNREAD_STREAMS) if quiet else []), off
         assert f.comp.phase == "wait_ready"
+        # their answers, refusals among them, are theirs: no tracked request takes one (an ACK names only
+        # the command), nothing is aborted or reported
+        reports = len(f.comp.reports)
+        for _ in off:
+            f.feed(m.MAVLink_command_ack_message(m.MAV_CMD_SET_MESSAGE_INTERVAL, m.MAV_RESULT_FAILED, 0, 0, 1, 191))
+        assert f.comp.phase == "wait_ready" and len(f.comp.reports) == reports and f.comp._stray_acks == 0
 
 
 def test_an_unanswered_command_is_retried_three_times_then_given_up():

@@ -105,7 +105,7 @@ def _extras() -> dict[int, list[bytes]]:
 
 
 def test_the_compiled_steady_loop_sends_the_python_steps_bytes_rows_and_counters(tmp_path: Path) -> None:
-    runs = []; hs = []
+    runs = []
     for name, compiled in (("compiled", True), ("python", False)):
         core, tr, log, stop, th, out, python_steps = _serve(tmp_path, name, compiled)
         ap = ScriptedAutopilot(tr.port, _extras())
@@ -284,7 +284,7 @@ def test_a_hostile_clock_value_leaves_the_compiled_loop_serving_as_the_python_st
     the simulator serves every step on both paths, and sends the same bytes."""
     from bridge.mavlink.sim_server import CompanionGate
 
-    runs = []; hs = []
+    runs = []
     for name, compiled in (("compiled", True), ("python", False)):
         gate = None
         if hostile.startswith("a gate"):

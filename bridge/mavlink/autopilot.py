@@ -1631,8 +1631,10 @@ class MockAutopilot:
         mid = _as_id(p1)
         if mid == 0:
             return _ACK_ACCEPTED  # heartbeat stays at 1 Hz
-        if mid < 0 or (mid not in _NAME_OF) or not _isfinite(p2) or p2 > MAX_INTERVAL_US:
+        if mid < 0 or not _isfinite(p2) or p2 > MAX_INTERVAL_US:
             return _ACK_DENIED  # NaN, +-inf or beyond PX4's int32 microseconds: not an interval
+        if mid not in _NAME_OF:
+            return _ACK_FAILED  # no such stream here (PX4 v1.15.2 answered so for MISSION_CURRENT)
         s = ln.streams.get(mid)
         if s is None:
             s = ln.streams[mid] = _Stream(0)

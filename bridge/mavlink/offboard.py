@@ -749,6 +749,7 @@ class OffboardCompanion:
         self._ts_sent: dict[int, int] = {}  # ts1 [ns] -> host send time [us]
         self._now_us = now_us
         self._cmd_queue: list[Any] = []  # COMMAND_LONGs waiting for an ODOMETRY's answer to ride on
+        self._stray_acks = 0  # ACKs still to come for untracked SET_MESSAGE_INTERVALs (_quiet_unread_streams)
         self._cmd_queued_us = now_us
         self.phase = "wait_heartbeat"
         self.result: str | None = None
@@ -1135,6 +1136,10 @@ class OffboardCompanion:
     def _on_ack(self, msg: Any, now_us: int) -> None:
         if msg.target_system not in (0, self.conn.system_id):
             return
+        if int(msg.command) == m.MAV_CMD_SET_MESSAGE_INTERVAL and self._stray_acks > 0:
+            # the answers to _quiet_unread_streams' requests come first, in order: not a tracked request's
+            self._stray_acks -= 1
+            return
         c = self._commands.pop(int(msg.command), None)
         if c is None:
             return
@@ -1290,6 +1295,7 @@ class OffboardCompanion:
             wanted.append((m.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, 0.0, False))  # asked once (REQUEST_MESSAGE)
         self._config_left = [w for w in wanted]
         self._config_unanswered = 0
+        self._stray_acks = 0  # (at a restart: the autopilot before it answers none of them)
         self._next_interval(now_us)
 
     def _quiet_unread_streams(self) -> None:
@@ -1299,6 +1305,9 @@ class OffboardCompanion:
         ids = list(_UNREAD_STREAMS) + ([] if self.config.use_rotor_speeds else [MAVLINK_MSG_ID_ESC_STATUS])
         for i in ids:
             self._send_command(m.MAV_CMD_SET_MESSAGE_INTERVAL, (float(i), -1.0), queue=True)
+        # their ACKs, skipped: one lost on the link only makes a later tracked request's ACK look lost (it
+        # is retried)
+        self._stray_acks += len(ids)
 
     def _next_interval(self, now_us: int) -> None:
         # one SET_MESSAGE_INTERVAL at a time: the ACK carries only the command id
@@ -1408,6 +1417,7 @@ class OffboardCompanion:
             return
         st.restarts += 1
         self._commands.clear()
+        self._cmd_queue.clear()  # (what the autopilot before the restart was to get: a new one gets anew)
         self._landed_state = None
         self._prearm_known = self._prearm_ok = False
         cfg = self.config
@@ -2125,7 +2135,9 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
         if args.ready_file:
             from pathlib import Path
 
-            Path(args.ready_file).write_text(f"{os.getpid()}\n")
+            tmp = Path(f"{args.ready_file}.tmp")
+            tmp.write_text(f"{os.getpid()}\n")
+            os.replace(tmp, args.ready_file)  # (whole when it appears)
         cpu0 = time.process_time()
         phase = serve_offboard(core, (ep.host, ep.port),
                                stop=lambda: stop_flag.is_set() or (stop is not None and stop()),

@@ -65,11 +65,11 @@ GATE_MAX_LAG_US = 2**62  # the loop's int64 gate arithmetic (t - lag) holds lags
 # I: the loop's integer state (in and out) and, from C_STEPS on, the counters it adds (folded, then zeroed).
 (I_FD, I_LISTENER_FD, I_SEQ, I_ARMED, I_LAST_SENSOR_T, I_FIRST_THRUST, I_HAS_OFF, I_OFF, I_T_US, I_T0, I_T_END,
  I_MATCH_TIME, I_N, I_STEP_US, I_PHYS_US, I_W_DRAWS, I_S_DRAWS, I_EPOCH, I_ROWS, I_LOG, I_CRASHED, I_N_KEYS, I_RX_N,
- I_RESULT, I_ERRNO, I_TX_SIZE, I_T0_PENDING, I_GATE_FD, I_GATE_HAS, I_GATE_LATEST, I_GATE_LAG,
+ I_RESULT, I_ERRNO, I_TX_SIZE, I_T0_PENDING, I_GATE_FD, I_GATE_HAS, I_GATE_LATEST, I_GATE_LAG, I_HELD,
  C_STEPS, C_ACTUATORS, C_NAN, C_CLAMPED, C_DISARMED, C_SENSOR, C_GPS, C_HSQ, C_RPM, C_ESC, C_ODOM, C_FRAMES_OUT,
  C_BYTES_OUT, C_FRAMES_IN, C_BYTES_IN, C_CRC_BYTES, C_DROPS, C_RECEIVED, C_SENT, C_ANSWERED, C_GATE_BAD,
- C_GATE_HOLDS) = range(53)
-I_SIZE = 53
+ C_GATE_HOLDS) = range(54)
+I_SIZE = 54
 # T: wall-clock state (monotonic seconds) and the timing sums it adds; the companion gate's clocks and bounds.
 (T_SLICE_END, T_STOP_BY, T_SENT, T_COMPUTE, T_WAIT, T_OVERLAPPED, T_GATE_DRAINED, T_GATE_LAST, T_GATE_RELEASE,
  T_GATE_READ, T_GATE_WAIT, T_GATE_HOLD_S) = range(12)
@@ -158,20 +158,23 @@ def steady_loop(I, T, rx, pfd, ts, S, keys, lastu, idle, P, tx, pay, f4, u4, SST
                     T[T_GATE_LAST] = _now(ts)
                 t_hold = _now(ts)
                 if I[I_GATE_HAS] != 0 and I[I_GATE_LATEST] < lim and t_hold - T[T_GATE_LAST] < T[T_GATE_RELEASE]:
-                    wait_ms = int(min(T[T_GATE_WAIT], T[T_STOP_BY] - t_hold) * 1000.0)
-                    if wait_ms <= 0:
+                    stop_ms = int((T[T_STOP_BY] - t_hold) * 1000.0)
+                    if stop_ms <= 0:
                         return R_STOP_CHECK  # (the stop bound within a millisecond: Python's check, then on)
+                    wait_ms = int(np.ceil(T[T_GATE_WAIT] * 1000.0))
+                    if wait_ms > stop_ms:
+                        wait_ms = stop_ms
                     gpfd[0] = I[I_GATE_FD]
                     gpfd[1] = _POLLIN
                     r = _poll(gpfd.ctypes.data, 1, wait_ms)
                     I[C_GATE_HOLDS] += 1
-                    held = _now(ts) - t_hold
-                    T[T_GATE_HOLD_S] += held
-                    T[T_WAIT] -= held  # (the next answer's wait counts from the send: PX4's part only)
+                    T[T_GATE_HOLD_S] += _now(ts) - t_hold
+                    # the answer after a hold waited for the companion too: not timed as PX4's (the Python
+                    # path's step after its hold is not timed either)
+                    I[I_HELD] = 1
                     if r < 0:
                         I[I_ERRNO] = _load_i32(_errno_location())
-                        if I[I_ERRNO] == _EINTR:
-                            return R_INTERRUPTED  # (Python runs its handler, the caller checks stop, then on)
+                        return R_INTERRUPTED if I[I_ERRNO] == _EINTR else R_TIMEOUT
                     continue
         if I[I_LOG] != 0 and I[I_ROWS] >= block.shape[0]:
             return R_BLOCK_FULL
@@ -302,10 +305,12 @@ def steady_loop(I, T, rx, pfd, ts, S, keys, lastu, idle, P, tx, pay, f4, u4, SST
         I[I_LAST_SENSOR_T] = t_new
         sent = _send(fd, tx.ctypes.data, size, _MSG_DONTWAIT)
         t_sent = _now(ts)
-        T[T_WAIT] += t_in - T[T_SENT]
+        if I[I_HELD] == 0:
+            T[T_WAIT] += t_in - T[T_SENT]
+            I[C_ANSWERED] += 1
+        I[I_HELD] = 0
         T[T_COMPUTE] += t_sent - t_in
         T[T_SENT] = t_sent
-        I[C_ANSWERED] += 1
         I[I_TX_SIZE] = size
         short = sent != size
         if short:
@@ -382,7 +387,7 @@ class SteadyLoop:
             self.block, self.D, self.speed_loop = np.zeros((1, 1)), np.zeros(0), False
         self._rx: Any = None
         self._rx_u8 = np.zeros(0, dtype=np.uint8)
-        self._answered = 0
+        self._answered = self._stepped = 0
         from .sim_server import FirstThrustClock
 
         self._first_thrust_clock = FirstThrustClock
@@ -513,6 +518,7 @@ class SteadyLoop:
                 plant._t0, plant._start_us = int(I[I_T0]), None
             plant._sync_truth()
         self._answered = int(I[C_ANSWERED])
+        self._stepped = steps
         tstat = self.transport.statistics
         tstat.bytes_received += int(I[C_RECEIVED])
         tstat.bytes_sent += int(I[C_SENT])
@@ -537,9 +543,11 @@ class SteadyLoop:
     def t_sent(self) -> float:
         return float(self.T[T_SENT])
 
-    def timing(self) -> tuple[float, float, float, int]:
-        """(compute_s, answer_wait_s, overlapped_s, answered) of the last run."""
-        return float(self.T[T_COMPUTE]), float(self.T[T_WAIT]), float(self.T[T_OVERLAPPED]), self._answered
+    def timing(self) -> tuple[float, float, float, int, int]:
+        """(compute_s, answer_wait_s, overlapped_s, answered, steps) of the last run: ``answered`` the steps
+        whose answer's wait is in answer_wait_s (not those after a hold of the companion gate)."""
+        return (float(self.T[T_COMPUTE]), float(self.T[T_WAIT]), float(self.T[T_OVERLAPPED]), self._answered,
+                self._stepped)
 
 
 def _fits(v: int | None) -> bool:

@@ -427,10 +427,10 @@ def serve_hil(
                     if compiled:
                         # many steps in one call (sim_fast); back here for what needs Python
                         code = steady.run(buf, t_sent, steady_end, monotonic() + _FAST_STOP_S, t_end_us, gate)
-                        c_s, w_s, o_s, k = steady.timing()
+                        c_s, w_s, o_s, k, n_steps = steady.timing()
                         compute_s, answer_wait_s, overlapped_s, answered = (
                             compute_s + c_s, answer_wait_s + w_s, overlapped_s + o_s, answered + k)
-                        compiled_steps += k
+                        compiled_steps += n_steps
                         t_sent = steady.t_sent
                         if code in steady_on:
                             if code == interrupted and monotonic() - t_sent >= _SILENT_S:
