@@ -166,7 +166,9 @@ def steady_loop(I, T, rx, pfd, ts, S, keys, lastu, idle, P, tx, pay, f4, u4, SST
                         wait_ms = stop_ms
                     gpfd[0] = I[I_GATE_FD]
                     gpfd[1] = _POLLIN
-                    r = _poll(gpfd.ctypes.data, 1, wait_ms)
+                    gpfd[2] = I[I_LISTENER_FD]  # (a client knocking meanwhile: as in the answer's wait)
+                    gpfd[3] = _POLLIN
+                    r = _poll(gpfd.ctypes.data, 2, wait_ms)
                     I[C_GATE_HOLDS] += 1
                     T[T_GATE_HOLD_S] += _now(ts) - t_hold
                     # the answer after a hold waited for the companion too: not timed as PX4's (the Python
@@ -175,6 +177,8 @@ def steady_loop(I, T, rx, pfd, ts, S, keys, lastu, idle, P, tx, pay, f4, u4, SST
                     if r < 0:
                         I[I_ERRNO] = _load_i32(_errno_location())
                         return R_INTERRUPTED if I[I_ERRNO] == _EINTR else R_TIMEOUT
+                    if r > 0 and (gpfd[3] >> 16) != 0:
+                        return R_LISTENER
                     continue
         if I[I_LOG] != 0 and I[I_ROWS] >= block.shape[0]:
             return R_BLOCK_FULL
@@ -395,7 +399,7 @@ class SteadyLoop:
         self.T[T_SLICE_END] = -np.inf
         self.I[I_GATE_FD] = -1
         self.gbuf = np.zeros(64, dtype=np.uint8)
-        self.gpfd = np.zeros(2, dtype=np.int32)
+        self.gpfd = np.zeros(4, dtype=np.int32)  # struct pollfd[2]: the gate, the listener
         self._call(np.zeros(0, dtype=np.uint8))
 
     def _call(self, rx: np.ndarray) -> int:
