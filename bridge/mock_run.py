@@ -315,7 +315,7 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
             return []
         _off_cpu()
         found = [(k, p.returncode) for k, p in procs.items() if k != "offboard" and p.poll() is not None]
-        if px4 is not None and not px4.alive:
+        if px4 is not None and px4.proc is not None and not px4.alive:
             found.append(("px4", px4.proc.returncode))
         return found
 
@@ -336,17 +336,23 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
         offboard_cmd = ["offboard", str(resolved), "--connect", comp_mav, "--airframe", airframe, "--interface",
                         interface, "--rate", f"{control_rate_hz:g}", "--log", str(out / OFFBOARD_FILE), "--stats",
                         str(out / "offboard_stats.json"), "--timeout", f"{bound:g}", *(offboard_args or [])]
-        if mode == "px4":
-            # PX4 does not wait for the companion: a companion still compiling its kernels (a cold cache,
-            # a changed file) while the simulator and PX4 boot, take off and time out missed the flight
-            # (the simulator's 130 s of vehicle time went by in 7.5 s). So the companion first, then the rest
-            # once it is ready.
-            ready.unlink(missing_ok=True)
-            procs["offboard"] = _start("offboard", [*offboard_cmd, "--ready-file", str(ready)], out)
+
+        def companion_ready() -> None:
+            nonlocal ready_wait_s
             t_wait = time.perf_counter()
             _wait_ready(ready, procs["offboard"], bound)
             ready_wait_s = time.perf_counter() - t_wait  # (the companion's --timeout runs from here on)
             ready.unlink(missing_ok=True)
+
+        if mode == "px4":
+            # PX4 does not wait for the companion: a companion still compiling its kernels (a cold cache,
+            # a changed file) while the simulator and PX4 boot, take off and time out missed the flight
+            # (the simulator's 130 s of vehicle time went by in 7.5 s). So PX4 starts once the companion is
+            # ready; the simulator meanwhile (nothing steps it before PX4), unless PX4 is already running.
+            ready.unlink(missing_ok=True)
+            procs["offboard"] = _start("offboard", [*offboard_cmd, "--ready-file", str(ready)], out)
+            if px4 is None:
+                companion_ready()
         # (a companion gone already: nothing else starts, and the checks below say why)
         if "offboard" not in procs or procs["offboard"].poll() is None:
             # the simulator stops by itself SIM_MARGIN_S of vehicle time past the flight (boot, landing and
@@ -364,6 +370,8 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
             if "offboard" not in procs:
                 procs["offboard"] = _start("offboard", offboard_cmd, out)
             if px4 is not None:
+                companion_ready()
+            if px4 is not None and procs["offboard"].poll() is None:
                 if pin_wanted and px4.lockstep:
                     # PX4 starts on the chain's CPU (its threads inherit it); the rest join it once flying
                     chain_cpu = claim_cpu(cpu, prefer=idlest_first(idle0))
