@@ -342,7 +342,6 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
             t_wait = time.perf_counter()
             _wait_ready(ready, procs["offboard"], bound)
             ready_wait_s = time.perf_counter() - t_wait  # (the companion's --timeout runs from here on)
-            ready.unlink(missing_ok=True)
 
         if mode == "px4":
             # PX4 does not wait for the companion: a companion still compiling its kernels (a cold cache,
@@ -371,11 +370,11 @@ def _run_chain(scenario: Scenario, out_dir, mode: str, hil: str, mav: str, *, wi
                 procs["offboard"] = _start("offboard", offboard_cmd, out)
             if px4 is not None:
                 companion_ready()
-            if px4 is not None and procs["offboard"].poll() is None:
-                if pin_wanted and px4.lockstep:
-                    # PX4 starts on the chain's CPU (its threads inherit it); the rest join it once flying
-                    chain_cpu = claim_cpu(cpu, prefer=idlest_first(idle0))
-                px4.start(chain_cpu.preexec(die_with_parent))
+                if procs["offboard"].poll() is None:
+                    if pin_wanted and px4.lockstep:
+                        # PX4 starts on the chain's CPU (its threads inherit it); the rest join it once flying
+                        chain_cpu = claim_cpu(cpu, prefer=idlest_first(idle0))
+                    px4.start(chain_cpu.preexec(die_with_parent))
         for name, pid in _chain(procs, px4):  # where they start (``pin`` records where they move)
             chain_cpu.observe(name, pid)
         off = procs["offboard"]

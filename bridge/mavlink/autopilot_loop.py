@@ -274,56 +274,52 @@ def steady_loop(L, F, I, W, S, est16, u, tx, otail, f4, u4, sc, J, C, M, tx2, rx
             if not same:  # UdpLink.read_one's drop (a flood costs the loop a receive each, not a return)
                 L[C_FOREIGN] += 1
                 L[C_FOREIGN_BYTES] += got
+            else:
+                L[C_API_RECV] += got
+                L[L_RX_N] = got
                 now = _now_us(ts)
-                if now >= _timer(L):  # (the general loop's timer check after the event, as below)
-                    L[L_TIMER_NOW] = now
-                    return R_TIMER
-                continue
-            L[C_API_RECV] += got
-            L[L_RX_N] = got
-            now = _now_us(ts)
-            # ---- the steady setpoint?
-            if L[L_PHASE] != 1 or got < 12 or (L[L_CAP] != 0 and got > L[L_CAP]):
-                return R_UNTAKEN_API
-            ka = _find(akeys, L[L_N_AKEYS], rxu[5], rxu[6])
-            if ka < 0:
-                return R_UNTAKEN_API
-            J[apf.J_SYS] = akeys[ka, 0]
-            J[apf.J_COMP] = akeys[ka, 1]
-            J[apf.J_LAST_SEQ] = akeys[ka, 2]
-            size = _sp_datagram(rxu, got, J, C, M, u, tx2, f4, u4)
-            if size == 0:
-                return R_UNTAKEN_API
-            # ---- its changes (FastPath.api's fold-back, kept here)
-            akeys[ka, 2] = J[apf.P_SEQ]
-            L[L_NOW] = now
-            L[C_SPS] += 1
-            L[C_API_BYTES] += got
-            L[C_API_CRC] += J[apf.P_CRC_BYTES]
-            L[C_API_DROPS] += J[apf.P_DROPS]
-            L[C_SAT] += J[apf.P_SAT]
-            t = L[L_T]
-            L[L_SP_T] = t
-            I[apf.I_SP_LAST_T] = t
-            waited = now - L[L_WAIT_START]
-            L[C_WAIT_TOTAL] += waited
-            if waited > L[C_WAIT_MAX]:
-                L[C_WAIT_MAX] = waited
-            L[L_PHASE] = 0
-            L[C_HAC_BYTES] += size
-            hs = (J[apf.J_HIL_SEQ] + 1) & 0xFF
-            J[apf.J_HIL_SEQ] = hs
-            I[apf.I_HIL_SEQ] = hs
-            F[F_MAH] = consumed_mah(F[F_MAH], F[F_BAT_A], t, L[L_BT])
-            L[L_BT] = t
-            # send_out: HIL_ACTUATOR_CONTROLS to the simulator (HilClient.send: nothing queued)
-            sent = _send(hfd, tx2.ctypes.data, size, _MSG_DONTWAIT)
-            if sent != size:
-                L[L_SEND_N] = size
-                L[L_RESULT] = sent
-                L[L_ERRNO] = _load_i32(_errno_location()) if sent < 0 else 0
-                return R_SEND_SHORT
-            L[C_TCP_OUT] += size
+                # ---- the steady setpoint?
+                if L[L_PHASE] != 1 or got < 12 or (L[L_CAP] != 0 and got > L[L_CAP]):
+                    return R_UNTAKEN_API
+                ka = _find(akeys, L[L_N_AKEYS], rxu[5], rxu[6])
+                if ka < 0:
+                    return R_UNTAKEN_API
+                J[apf.J_SYS] = akeys[ka, 0]
+                J[apf.J_COMP] = akeys[ka, 1]
+                J[apf.J_LAST_SEQ] = akeys[ka, 2]
+                size = _sp_datagram(rxu, got, J, C, M, u, tx2, f4, u4)
+                if size == 0:
+                    return R_UNTAKEN_API
+                # ---- its changes (FastPath.api's fold-back, kept here)
+                akeys[ka, 2] = J[apf.P_SEQ]
+                L[L_NOW] = now
+                L[C_SPS] += 1
+                L[C_API_BYTES] += got
+                L[C_API_CRC] += J[apf.P_CRC_BYTES]
+                L[C_API_DROPS] += J[apf.P_DROPS]
+                L[C_SAT] += J[apf.P_SAT]
+                t = L[L_T]
+                L[L_SP_T] = t
+                I[apf.I_SP_LAST_T] = t
+                waited = now - L[L_WAIT_START]
+                L[C_WAIT_TOTAL] += waited
+                if waited > L[C_WAIT_MAX]:
+                    L[C_WAIT_MAX] = waited
+                L[L_PHASE] = 0
+                L[C_HAC_BYTES] += size
+                hs = (J[apf.J_HIL_SEQ] + 1) & 0xFF
+                J[apf.J_HIL_SEQ] = hs
+                I[apf.I_HIL_SEQ] = hs
+                F[F_MAH] = consumed_mah(F[F_MAH], F[F_BAT_A], t, L[L_BT])
+                L[L_BT] = t
+                # send_out: HIL_ACTUATOR_CONTROLS to the simulator (HilClient.send: nothing queued)
+                sent = _send(hfd, tx2.ctypes.data, size, _MSG_DONTWAIT)
+                if sent != size:
+                    L[L_SEND_N] = size
+                    L[L_RESULT] = sent
+                    L[L_ERRNO] = _load_i32(_errno_location()) if sent < 0 else 0
+                    return R_SEND_SHORT
+                L[C_TCP_OUT] += size
         # the general loop's timer check after the event
         now = _now_us(ts)
         if now >= _timer(L):

@@ -144,7 +144,8 @@ from sim.jit import JIT_ENABLED, kernel, refresh_cache_on_change
 from sim.params import VehicleParams
 
 from . import units
-from .core import MAVLINK_MSG_ID_ESC_INFO, MAVLINK_MSG_ID_ESC_STATUS, MAVLink_esc_status_message, MavlinkConnection, SigningConfig, mavlink2
+from .core import (MAVLINK_MSG_ID_ESC_INFO, MAVLINK_MSG_ID_ESC_STATUS, MavlinkConnection, MAVLink_esc_status_message,
+                   SigningConfig, mavlink2)
 from .wire_kernel import HEADER_LEN, crc_ok, frame_in_place, get_f32, get_uint, put_f32, put_uint
 
 m = mavlink2

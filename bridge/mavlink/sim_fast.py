@@ -52,7 +52,7 @@ from sim.jit import JIT_ENABLED, kernel, refresh_cache_on_change
 
 __all__ = ["SteadyLoop", "steady_loop", "CARRY_ON", "R_SLICE", "R_LIMIT", "R_TIMEOUT", "R_INTERRUPTED", "R_UNTAKEN",
            "R_RECV_END", "R_SEND_SHORT", "R_CRASHED", "R_BLOCK_FULL", "R_LISTENER", "R_STOP_CHECK",
-           "R_NOISE", "GATE_MAX_LAG_US"]
+           "R_NOISE"]
 
 # Why steady_loop returned.
 (R_SLICE, R_LIMIT, R_TIMEOUT, R_INTERRUPTED, R_UNTAKEN, R_RECV_END, R_SEND_SHORT, R_CRASHED, R_BLOCK_FULL,
@@ -60,7 +60,6 @@ __all__ = ["SteadyLoop", "steady_loop", "CARRY_ON", "R_SLICE", "R_LIMIT", "R_TIM
 # after these the caller checks what it checks before a step and calls again (the rest: its general loop's,
 # or R_UNTAKEN's answer to its Python step)
 CARRY_ON = (R_BLOCK_FULL, R_CRASHED, R_SEND_SHORT, R_INTERRUPTED, R_STOP_CHECK, R_NOISE)
-GATE_MAX_LAG_US = 2**62  # the loop's int64 gate arithmetic (t - lag) holds lags up to this
 
 # I: the loop's integer state (in and out) and, from C_STEPS on, the counters it adds (folded, then zeroed).
 (I_FD, I_LISTENER_FD, I_SEQ, I_ARMED, I_LAST_SENSOR_T, I_FIRST_THRUST, I_HAS_OFF, I_OFF, I_T_US, I_T0, I_T_END,
@@ -455,8 +454,6 @@ class SteadyLoop:
         if gate is None:
             I[I_GATE_FD] = -1
         else:
-            if not 0 <= gate.lag_us <= GATE_MAX_LAG_US:
-                raise ValueError(f"a companion gate's lag of {gate.lag_us} us is beyond the loop's int64 arithmetic")
             I[I_GATE_FD], I[I_GATE_LAG] = gate.sock.fileno(), gate.lag_us
             I[I_GATE_HAS], I[I_GATE_LATEST] = (0, 0) if gate.latest_us is None else (1, gate.latest_us)
             T[T_GATE_DRAINED], T[T_GATE_LAST] = gate._drained_at, gate._last_wall

@@ -220,9 +220,13 @@ class CompanionGate:
     finished or died, or its stamps are lost), it holds nothing.
     """
 
+    MAX_LAG_US = 2**62  # (sim_fast's loop compares t - lag in int64: any stamp, no overflow)
+
     def __init__(self, port: int, lag_us: int = 24_000, release_s: float = 0.1, host: str = "127.0.0.1") -> None:
         import socket
 
+        if not 0 <= lag_us <= self.MAX_LAG_US:
+            raise ValueError(f"lag_us: expected microseconds from 0 to 2**62, found {lag_us}")
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((host, port))
         self.sock.setblocking(False)
@@ -313,7 +317,6 @@ def serve_hil(
         except NotImplementedError:
             steady = None
         steady_on, untaken = sim_fast.CARRY_ON, sim_fast.R_UNTAKEN
-        gate_fits = gate is None or 0 <= gate.lag_us <= sim_fast.GATE_MAX_LAG_US
         interrupted = sim_fast.R_INTERRUPTED
     boot_pacer = Pacer(1.0)  # the boot: real time at most (below)
     sim = core.sim
@@ -419,7 +422,7 @@ def serve_hil(
                             or core.safing or not fast_ready()
                             or (not flag_warned and statistics.autopilot_lockstep_flag is False)):
                         break
-                    compiled = steady is not None and steady.usable() and gate_fits
+                    compiled = steady is not None and steady.usable()
                     if not compiled and gate is not None and gate.holding(sim.t_us):
                         break  # (the compiled loop asks the gate itself, and waits while it holds)
                     if t_sent >= (steady_end if compiled else slice_end):
@@ -555,7 +558,7 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         say(f"--duration: expected seconds > 0, found {args.duration}")
         return EXIT_BAD_INPUT
-    if not 0 <= args.gate_lag_us <= 2**62:
+    if not 0 <= args.gate_lag_us <= CompanionGate.MAX_LAG_US:
         say(f"--gate-lag-us: expected microseconds from 0 to 2**62, found {args.gate_lag_us}")
         return EXIT_BAD_INPUT
     try:
