@@ -43,6 +43,9 @@ E0 = 1500  # the vehicle flies offboard in lockstep from about step 1400
 STEPS = 2600
 RECONNECT_AT = E0 + 600  # (in the offboard flight: the compiled loop sees the simulator's end)
 TIMEOUT_S = 20.0
+# the autopilot's start: the first one compiles the loop's kernel (5-8 s on a quiet host; over 20 s once, in a
+# fresh clone's cold cache on a loaded machine)
+STARTUP_S = 180.0
 FLOOD = 100  # datagrams from a foreign address at one step (300 overflowed the socket buffer of the general
 # loop, slower to drain them: the setpoint behind them was lost)
 # host-time statistics (how long the autopilot waited) and state (host clock readings): not the same twice
@@ -167,7 +170,7 @@ def _fly(loop: bool, plant_bug: bool = False, events: bool = True, **config: Any
     sock = None
     try:
         th.start()
-        got = ports.get(timeout=TIMEOUT_S)
+        got = ports.get(timeout=STARTUP_S)
         assert got is not None, result.get("error")
         ap_addr = ("127.0.0.1", got[0])
         lsock.settimeout(TIMEOUT_S)
