@@ -255,7 +255,9 @@ def test_the_chain_stops_soon_after_the_companion(runs):
     duration = runs["scenario"].duration_s
     for key in ("mock", "mock2"):
         unpinned = runs[key].summary["mavlink"]["programs"]["sim"]["sim_time_s"]
-        assert unpinned <= duration + 15.0, unpinned
+        # (ci_smoke's 3 s: 11.7 s on a quiet host, 19.5 s once in a fresh clone's make test on a loaded one,
+        # where the chain's steps outran the parent's stop)
+        assert unpinned <= duration + 30.0, unpinned
     pinned = runs["pinned"].summary["mavlink"]["programs"]["sim"]["sim_time_s"]
     assert pinned <= duration + SIM_MARGIN_S + 0.01, pinned
 
