@@ -14,13 +14,17 @@ from typing import Literal
 
 import numpy as np
 
-BLOCK = 4096  # values drawn per refill at least
+BLOCK = 4096  # values drawn at the first refill at least
+# Each refill draws twice the one before, up to MAX_BLOCK (512 KiB): a refill is one return of a compiled
+# loop to Python, which costs far more than its draws, so a long run refills rarely and a short one draws
+# little ahead.
+MAX_BLOCK = 1 << 16
 
 
 class NoiseBuffer:
     """``buf`` (float64) and ``cursor`` (int64 (1,)): the kernel's view of one noise stream."""
 
-    __slots__ = ("rng", "kind", "buf", "cursor")
+    __slots__ = ("rng", "kind", "buf", "cursor", "block")
 
     def __init__(self, rng: np.random.Generator, kind: Literal["normal", "uniform"]) -> None:
         if kind not in ("normal", "uniform"):
@@ -28,6 +32,7 @@ class NoiseBuffer:
         self.rng, self.kind = rng, kind
         self.buf = np.zeros(0)
         self.cursor = np.zeros(1, dtype=np.int64)
+        self.block = BLOCK  # the next refill's size at least
 
     def _draw(self, n: int) -> np.ndarray:
         return self.rng.standard_normal(n) if self.kind == "normal" else self.rng.uniform(-1.0, 1.0, n)
@@ -38,5 +43,6 @@ class NoiseBuffer:
         left = self.buf.shape[0] - c
         if left >= n:
             return
-        self.buf = np.concatenate((self.buf[c:], self._draw(max(BLOCK, n - left))))
+        self.buf = np.concatenate((self.buf[c:], self._draw(max(self.block, n - left))))
         self.cursor[0] = 0
+        self.block = min(2 * self.block, MAX_BLOCK)
