@@ -812,6 +812,7 @@ def px4_run(launcher: str, seconds: float, version: str = "v1.15", cpu: str = "o
     s = r.summary
     hil = (s.get("mavlink") or {}).get("hil") or {}
     sim = ((s.get("mavlink") or {}).get("programs") or {}).get("sim") or {}
+    tm = sim.get("timing") or {}
     loop_wall = float(sim.get("wall_time_s") or 0.0)
     return {"status": s["status"], "version": version, "flight_s": s["duration_s"],
             "real_time_factor": float(sim.get("sim_time_s") or 0.0) / loop_wall if loop_wall > 0 else None,
@@ -822,7 +823,17 @@ def px4_run(launcher: str, seconds: float, version: str = "v1.15", cpu: str = "o
                                           if hil.get("simulator_cpu_per_step_ms") else None),
             "simulator_share": hil.get("simulator_share_of_wall"),
             "simulator_cpu_share": hil.get("simulator_cpu_share_of_wall"),
+            "simulator_system_cpu_per_step_us": hil.get("simulator_system_cpu_per_step_us"),
+            "simulator_system_cpu_share": hil.get("simulator_system_cpu_share_of_wall"),
+            "simulator_context_switches_per_step": _per_step(tm.get("context_switches"), hil.get("steps")),
             "cpu": s.get("cpu")}
+
+
+def _per_step(counts: dict[str, Any] | None, steps: Any) -> dict[str, float] | None:
+    """Counters per HIL step (None without them)."""
+    if not counts or not steps:
+        return None
+    return {k: float(v) / float(steps) for k, v in counts.items()}
 
 
 def _median_run(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
@@ -1112,6 +1123,13 @@ def table_rows(r: dict[str, Any]) -> list[tuple[str, str, str]]:
                      f"{_fmt(px['simulator_cpu_per_step_us'], ' us', 0)} of simulator CPU a step; answer recv to "
                      f"send returned {_fmt(px['simulator_step_us'], ' us', 0)} = "
                      f"{_fmt(100 * (px['simulator_share'] or math.nan), ' %', 0)} (PX4 runs inside that send)"))
+        if px.get("simulator_system_cpu_share") is not None:
+            cs = px.get("simulator_context_switches_per_step") or {}
+            rows.append(("  of it in the kernel (the sockets' floor)",
+                         _fmt(100 * px["simulator_system_cpu_share"], " %", 0),
+                         f"{_fmt(px['simulator_system_cpu_per_step_us'], ' us', 0)} of system CPU a step; "
+                         f"{cs.get('voluntary', math.nan):.2f} + {cs.get('involuntary', math.nan):.2f} context "
+                         "switches a step (waits + preemptions)"))
     rows += [
         ("physics step, compiled ESC", _fmt(st["physics_step"], " us"),
          f"{st['physics_step_python_esc'] / st['physics_step']:.1f}x faster than Python ESC ({st['physics_step_python_esc']:.0f} us), "

@@ -734,6 +734,11 @@ def _link_stats(out: Path, step_us: int) -> dict[str, Any]:
                 # the simulator process's CPU time (physics, MAVLink, sockets, truth log) per wall second
                 hil["simulator_cpu_share_of_wall"] = tm["simulator_cpu_s"] / wall
                 hil["simulator_cpu_per_step_ms"] = 1e3 * tm["simulator_cpu_s"] / steps if steps else None
+            if tm.get("simulator_system_cpu_s") is not None:
+                # of it, the kernel's: the sockets' floor (docs/px4.md)
+                hil["simulator_system_cpu_share_of_wall"] = tm["simulator_system_cpu_s"] / wall
+                hil["simulator_system_cpu_per_step_us"] = (1e6 * tm["simulator_system_cpu_s"] / steps
+                                                           if steps else None)
             hil["autopilot_answer_mean_ms"] = tm.get("autopilot_answer_mean_ms")
             hil["simulator_step_mean_ms"] = tm.get("simulator_step_mean_ms")
         if steps:

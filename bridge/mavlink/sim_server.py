@@ -91,6 +91,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import resource
 import signal
 import sys
 import threading
@@ -323,6 +324,7 @@ def serve_hil(
     t_start = sim.t_us
     wall0 = time.monotonic()
     cpu0 = time.process_time()
+    ru0 = resource.getrusage(resource.RUSAGE_SELF)
     reason = "stopped"
     waiting_said: str | None = None
     flag_warned = False
@@ -482,8 +484,19 @@ def serve_hil(
                 # all of this process's CPU time (user + system, every thread) while it served: what the
                 # simulator costs the machine per step, whatever ran in between (PX4 woken by our send)
                 "simulator_cpu_s": time.process_time() - cpu0,
+                # of it, the kernel's (the sockets' calls, the context switches at each wait): the floor
+                # no work of ours removes; and how often the process was switched out
+                **_kernel_share(ru0),
                 **({"companion_gate": gate.statistics()} if gate is not None else {})},
     )
+
+
+def _kernel_share(ru0: resource.struct_rusage) -> dict[str, Any]:
+    """This process's system CPU time and context switches since ``ru0`` (getrusage: every thread)."""
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return {"simulator_system_cpu_s": ru.ru_stime - ru0.ru_stime,
+            "context_switches": {"voluntary": ru.ru_nvcsw - ru0.ru_nvcsw,
+                                 "involuntary": ru.ru_nivcsw - ru0.ru_nivcsw}}
 
 
 # ----------------------------------------------------------------------------- CLI
