@@ -155,6 +155,11 @@ def test_the_summary_has_the_mavlink_link_statistics(runs):
     assert ls["matched"] >= 3000 and 0 < ls["mean"] <= ls["max"]
     assert hil["step_us"] == 1000 and 0 < hil["step_round_trip_ms_mean"] < 1000
     assert math.isfinite(hil["step_round_trip_ms_mean"])
+    # the simulator's CPU a step, and the kernel's part of it; each step it is switched out, waiting for the
+    # answer or (on the autopilot's CPU) preempted by it
+    assert 0 <= hil["simulator_system_cpu_share_of_wall"] <= hil["simulator_cpu_share_of_wall"]
+    switches = mv["programs"]["sim"]["timing"]["context_switches"]
+    assert switches["voluntary"] + switches["involuntary"] >= 0.5 * steps, switches
     # the raw per-program statistics stay available
     assert set(mv["programs"]) == {"sim", "autopilot", "offboard"} and all(mv["programs"].values())
 
