@@ -179,14 +179,14 @@ def lockstep_survives(faults: LinkFaultConfig | None) -> bool:
 def companion_gate_lag_us(faults: LinkFaultConfig | None) -> int:
     """How far (vehicle time) the simulator may run ahead of the companion's last answered ODOMETRY.
 
-    On a clean link, one ODOMETRY period and one HIL step: the companion's answer reaches PX4 within a
-    step of the next ODOMETRY, as on a real vehicle (a longer lag lets a fast simulator run ahead, and
-    the companion then flies on older estimates). On a link that loses or delays datagrams an ODOMETRY
-    may never be answered, and the next one comes only once PX4 runs on: three periods, or each loss
-    waits out the gate's release. Measured both ways in docs/px4.md, "The companion gate's lag".
+    On a clean link, one ODOMETRY period and two HIL steps: the simulator must reach the step at which
+    PX4 sends the next ODOMETRY (v1.13 sends some up to three steps after their own time), and no further,
+    or the companion flies on older estimates than a real one would. On a link that loses or delays
+    datagrams an ODOMETRY may never be answered, and the next one comes only once PX4 runs on: three
+    periods, or each loss waits out the gate's release. Measured in docs/px4.md, "The companion gate's lag".
     """
     if lockstep_survives(faults):
-        return PX4_ODOMETRY_PERIOD_US + PX4_STEP_US
+        return PX4_ODOMETRY_PERIOD_US + 2 * PX4_STEP_US
     return 3 * PX4_ODOMETRY_PERIOD_US
 
 

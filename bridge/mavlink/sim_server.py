@@ -529,7 +529,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gate-lag-us", type=int, default=24_000, metavar="US",
                    help="how far the simulator may run ahead of the companion (default 24000: 3 ODOMETRY "
                         "periods of PX4's 125 Hz, so that two ODOMETRY lost in a row do not stall it; quadlink run "
-                        "--mode px4 passes one period and one step on a clean offboard link)")
+                        "--mode px4 passes one period and two steps on a clean offboard link)")
     p.add_argument("--odometry-as", choices=("mocap", "vision"), default="mocap",
                    help="ODOMETRY's estimator_type: mocap (PX4 v1.13's EKF2 ignores it; default) or vision "
                         "(fused by EKF2 when its vision parameters are set: QUADLINK_EKF2_VISION=1)")
