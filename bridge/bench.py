@@ -826,6 +826,7 @@ def px4_run(launcher: str, seconds: float, version: str = "v1.15", cpu: str = "o
             "simulator_system_cpu_per_step_us": hil.get("simulator_system_cpu_per_step_us"),
             "simulator_system_cpu_share": hil.get("simulator_system_cpu_share_of_wall"),
             "simulator_context_switches_per_step": _per_step(tm.get("context_switches"), hil.get("steps")),
+            "companion_cpu_per_step_us": (hil.get("cpu_per_step_us") or {}).get("offboard"),
             "cpu": s.get("cpu")}
 
 
@@ -1130,6 +1131,11 @@ def table_rows(r: dict[str, Any]) -> list[tuple[str, str, str]]:
                          f"{_fmt(px['simulator_system_cpu_per_step_us'], ' us', 0)} of system CPU a step; "
                          f"{cs.get('voluntary', math.nan):.2f} + {cs.get('involuntary', math.nan):.2f} context "
                          "switches a step (waits + preemptions)"))
+        if px.get("companion_cpu_per_step_us") is not None and px.get("step_wall_us"):
+            rows.append(("the companion's CPU beside it (the controller under test)",
+                         _fmt(100 * px["companion_cpu_per_step_us"] / px["step_wall_us"], " %", 0),
+                         f"{_fmt(px['companion_cpu_per_step_us'], ' us', 0)} a HIL step (an ODOMETRY every "
+                         "second step)"))
     rows += [
         ("physics step, compiled ESC", _fmt(st["physics_step"], " us"),
          f"{st['physics_step_python_esc'] / st['physics_step']:.1f}x faster than Python ESC ({st['physics_step_python_esc']:.0f} us), "

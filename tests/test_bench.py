@@ -83,13 +83,16 @@ def test_the_table_reports_a_px4_run_and_a_failed_one(bench: dict) -> None:
            "step_wall_us": 800.0, "px4_answer_us": 600.0, "simulator_step_us": 150.0,
            "simulator_cpu_per_step_us": 120.0, "simulator_share": 0.19, "simulator_cpu_share": 0.15,
            "simulator_system_cpu_per_step_us": 48.0, "simulator_system_cpu_share": 0.06,
-           "simulator_context_switches_per_step": {"voluntary": 0.7, "involuntary": 0.6}}
+           "simulator_context_switches_per_step": {"voluntary": 0.7, "involuntary": 0.6},
+           "companion_cpu_per_step_us": 160.0}
     rows = {a: (b, c) for a, b, c in table_rows({**bench, "px4": px4})}
     share = rows["quadlink's share of a PX4 lockstep step (simulator CPU)"]
     assert share[0] == "15 %"
     assert share[1].startswith("120 us of simulator CPU a step; answer recv to send returned 150 us = 19 %")
     kernel = rows["  of it in the kernel (the sockets' floor)"]
     assert kernel == ("6 %", "48 us of system CPU a step; 0.70 + 0.60 context switches a step (waits + preemptions)")
+    assert rows["the companion's CPU beside it (the controller under test)"] == (
+        "20 %", "160 us a HIL step (an ODOMETRY every second step)")
     assert rows["PX4 v1.15 lockstep chain (paper_px4)"][0] == "5.00x RT"
     failed = {a for a, _, _ in table_rows({**bench, "px4": {"status": "failed", "error": "no PX4"}})}
     assert not any("PX4" in a for a in failed)
