@@ -117,7 +117,6 @@ def _stop(p: subprocess.Popen, wait_s: float = 5.0, grace_s: float = 0.0) -> int
 
 
 PX4_STEP_US = 4000  # PX4 SITL's HIL step (250 Hz)
-PX4_ODOMETRY_PERIOD_US = 8000  # what PX4 streams to a companion in lockstep, whatever is asked (docs/px4.md)
 LANDING_WAIT_S = 60.0  # wall-clock bound on the autopilot's failsafe landing after the companion has gone
 SIM_MARGIN_S = 120.0  # vehicle time the simulator runs past the scenario's duration at most
 
@@ -176,20 +175,6 @@ def lockstep_survives(faults: LinkFaultConfig | None) -> bool:
                     faults.reorder_fraction))
 
 
-def companion_gate_lag_us(faults: LinkFaultConfig | None) -> int:
-    """How far (vehicle time) the simulator may run ahead of the companion's last answered ODOMETRY.
-
-    On a clean link, one ODOMETRY period and two HIL steps: the simulator must reach the step at which
-    PX4 sends the next ODOMETRY (v1.13 sends some up to three steps after their own time), and no further,
-    or the companion flies on older estimates than a real one would. On a link that loses or delays
-    datagrams an ODOMETRY may never be answered, and the next one comes only once PX4 runs on: three
-    periods, or each loss waits out the gate's release. Measured in docs/px4.md, "The companion gate's lag".
-    """
-    if lockstep_survives(faults):
-        return PX4_ODOMETRY_PERIOD_US + 2 * PX4_STEP_US
-    return 3 * PX4_ODOMETRY_PERIOD_US
-
-
 def run_px4(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, *,
             progress: bool | None = None, write_report: bool = True, wall_timeout_s: float | None = None,
             control_rate_hz: float = 1e6 / PX4_STEP_US, interface: str = "rates", free_run: bool = False,
@@ -214,7 +199,7 @@ def run_px4(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, *
     ungated, at ~2x under load, the v1.15 run was seen to oscillate (64 deg
     of tilt). So the simulator also waits for the companion's answers (its
     companion gate, ``sim --companion-gate``), which bounds the companion's
-    lag in vehicle time whatever the speed (``companion_gate_lag_us``).
+    lag in vehicle time whatever the speed (``CompanionGate``).
 
     ``cpu``: where the chain runs, PX4 included (``bridge.cpu_affinity``): only a lockstep PX4 that
     quadlink starts is pinned (a running PX4's CPUs are its own; a free-running one keeps wall time).
@@ -235,12 +220,10 @@ def run_px4(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, *
     sim_args += ["--step-us", str(PX4_STEP_US), "--wind-clock", "takeoff",
                  "--odometry-as", "vision" if vision else "mocap"]
     offboard_args: list[str] = []
-    lag_us = None
     if not free_run:
         # lockstep through the companion too (bridge.mavlink.sim_server.CompanionGate): PX4 does not wait
         gate_port = _free_port(socket.SOCK_DGRAM)
-        lag_us = companion_gate_lag_us(scenario.faults.offboard_link)
-        sim_args += ["--companion-gate", str(gate_port), "--gate-lag-us", str(lag_us)]
+        sim_args += ["--companion-gate", str(gate_port)]
         offboard_args += ["--gate", f"udp://127.0.0.1:{gate_port}"]
     return _run_chain(scenario, out, "px4", f"tcp://127.0.0.1:{ports.hil_tcp}",
                       f"udp://127.0.0.1:{ports.offboard_udp}",
@@ -253,7 +236,6 @@ def run_px4(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, *
                       extra={"px4": {"version": version, "lockstep": not free_run,
                                               "instance": ports.instance, "started_by_quadlink": px4 is not None,
                                               "sim_speed": 1.0 if free_run else speed,
-                                              "companion_gate_lag_us": lag_us,
                                               "state_source": scenario.controller.state_source}})
 
 

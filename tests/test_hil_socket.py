@@ -564,6 +564,35 @@ def _stamp(t_us: int) -> bytes:
     return t_us.to_bytes(8, "little", signed=True)
 
 
+def test_a_step_the_companion_gate_held_for_step_release_s_goes_through_then_the_next_one_is_held() -> None:
+    """A live companion that answers nothing new (it waits for an ODOMETRY that PX4 sends only once the
+    simulator runs on): each step is held step_release_s, then let through, once, and counted."""
+    from bridge.mavlink.sim_server import CompanionGate
+
+    port = free_port(socket.SOCK_DGRAM)
+    gate = CompanionGate(port, lag_us=8000, release_s=10.0, step_release_s=0.05)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        tx.sendto(_stamp(0), ("127.0.0.1", port))
+        time.sleep(0.005)
+        for k, t_us in enumerate((12_000, 16_000, 20_000)):
+            t0 = time.monotonic()
+            while gate.holding(t_us):
+                assert time.monotonic() - t0 < 1.0
+                gate.wait(gate.hold_wait_s)
+            held = time.monotonic() - t0
+            assert 0.05 <= held < 0.5, (t_us, held)
+            assert not gate.holding(t_us)  # (asked again for the step it let through: still through)
+            assert gate.step_releases == k + 1
+        tx.sendto(_stamp(16_000), ("127.0.0.1", port))  # the companion answers again: within the lag
+        time.sleep(0.01)
+        assert not gate.holding(24_000) and gate.step_releases == 3
+        assert gate.statistics()["step_releases"] == 3
+    finally:
+        tx.close()
+        gate.close()
+
+
 def test_the_companion_gate_holds_a_simulator_ahead_and_releases_a_silent_companion() -> None:
     """CompanionGate: the simulator may not run more than lag_us ahead of the companion's last answered
     ODOMETRY; once the companion has been silent for release_s of wall time nothing holds, even if its last

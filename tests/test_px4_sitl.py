@@ -10,8 +10,7 @@ Specification:
 - the mock autopilot and PX4 fly the same scenario on the same path within
   a factor of 2 of each other's RMS error (PX4's own spread run to run);
 - in lockstep the simulator stays within one ODOMETRY period and two HIL
-  steps of the companion's answers on a clean offboard link, three periods
-  on a lossy one.
+  steps (16 ms) of the companion's answers.
 (The MAVSDK client test against PX4 is in test_mavsdk_client.py.)
 
 Each test runs its own PX4 instance (its own ports) and stops it by PID.
@@ -97,7 +96,7 @@ def test_each_readme_px4_command_flies_section_5_3_through_px4(k: int, tmp_path:
         assert cpu["programs"]["px4"] == sorted(os.sched_getaffinity(0)), cpu
     if "--free-run" not in cmd:  # the companion gate's lag, as the simulator took it
         gate = s["mavlink"]["programs"]["sim"]["timing"]["companion_gate"]
-        assert gate["lag_us"] == s["px4"]["companion_gate_lag_us"] == (24_000 if "loss_fraction" in cmd else 16_000)
+        assert gate["lag_us"] == 16_000, gate
     fe, rms = s["final_position_error_m"], s["rms_position_error_m"]
     actuators = s["interface"] == "actuators"
     if actuators:
@@ -109,19 +108,6 @@ def test_each_readme_px4_command_flies_section_5_3_through_px4(k: int, tmp_path:
         _RESULTS[s["interface"] + ("-v1.15" if "--v1.15" in cmd else "")] = s
     print(f"\n{cmd}: final {fe * 1000:.1f} mm, RMS {rms * 1000:.1f} mm, peak tilt {s['peak_tilt_deg']:.1f} deg, "
           f"{s['real_time_factor']:.2f}x real time")
-
-
-def test_the_companion_gate_lags_one_odometry_period_and_two_steps_on_a_clean_link_three_periods_on_a_lossy_one():
-    from bridge.faults import LinkFaultConfig
-    from bridge.mock_run import PX4_ODOMETRY_PERIOD_US, PX4_STEP_US, companion_gate_lag_us
-
-    clean = PX4_ODOMETRY_PERIOD_US + 2 * PX4_STEP_US
-    assert companion_gate_lag_us(None) == clean == 16_000
-    assert companion_gate_lag_us(LinkFaultConfig()) == clean
-    assert companion_gate_lag_us(LinkFaultConfig(duplicate_fraction=0.1)) == clean  # a duplicate is answered
-    for faulty in ({"loss_fraction": 0.1}, {"corrupt_fraction": 0.01}, {"delay_ms": 5.0}, {"jitter_ms": 2.0},
-                   {"reorder_fraction": 0.1}):
-        assert companion_gate_lag_us(LinkFaultConfig(**faulty)) == 3 * PX4_ODOMETRY_PERIOD_US, faulty
 
 
 @needs_px4

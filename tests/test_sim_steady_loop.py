@@ -218,7 +218,8 @@ def test_behind_a_companion_gate_the_compiled_loop_steps_as_the_python_steps_and
         tmp_path: Path) -> None:
     """PX4's chain: the simulator keeps within the gate's lag of the companion's stamps (CompanionGate). A
     scripted autopilot answers every step and stamps each answered step's time, except for four stretches of
-    steps with no stamps (a hold, then the gate's release), and one datagram that is no stamp. Both paths send
+    steps with no stamps (holds, steps let through one at a time, then the gate's release), and one datagram
+    that is no stamp. Both paths send
     the same bytes and count the stray; before the stretch no HIL_SENSOR is ever more than lag + one step
     past the newest stamp sent before it. The compiled loop reads the stamps and holds itself: Python steps
     none of it but the first."""
@@ -262,15 +263,18 @@ def test_behind_a_companion_gate_the_compiled_loop_steps_as_the_python_steps_and
             gate.close()
         assert "result" in out
         runs.append((bytes(ap.received), ap.times, newest, core.statistics.as_dict(), core.conn.statistics.as_dict(),
-                     (tmp_path / f"{name}.f64").read_bytes(), gate.holds, python_steps[0], gate.bad_datagrams))
-    ((rx_c, t_c, new_c, hil_c, link_c, log_c, holds_c, py_c, bad_c),
-     (rx_p, t_p, new_p, hil_p, link_p, log_p, holds_p, _, bad_p)) = runs
+                     (tmp_path / f"{name}.f64").read_bytes(), gate.holds, python_steps[0], gate.bad_datagrams,
+                     gate.step_releases))
+    ((rx_c, t_c, new_c, hil_c, link_c, log_c, holds_c, py_c, bad_c, rel_c),
+     (rx_p, t_p, new_p, hil_p, link_p, log_p, holds_p, _, bad_p, rel_p)) = runs
     assert rx_c == rx_p and t_c == t_p and log_c == log_p and hil_c == hil_p and link_c == link_p
     assert bad_c == bad_p == 1
     for times, newest in ((t_c, new_c), (t_p, new_p)):
         for k in range(1, stretches[0].start):  # (step 0's sensor precedes every stamp)
             assert times[k] <= newest[k] + lag_us + 1000, (k, times[k], newest[k])
     assert holds_c >= 4 and holds_p >= 4  # each quiet stretch held the simulator until the gate let go
+    # (a step at a time, each after step_release_s, until the companion's silence released the gate)
+    assert rel_c >= 4 and rel_p >= 4, (rel_c, rel_p)
     if JIT_ENABLED:
         # (the first step and those a due stream the loop does not pack makes Python's, 6 here; where the
         # loop left the gate to Python: 6 + one after each hold, and each step of a released gate)

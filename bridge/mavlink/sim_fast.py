@@ -65,14 +65,15 @@ CARRY_ON = (R_BLOCK_FULL, R_CRASHED, R_SEND_SHORT, R_INTERRUPTED, R_STOP_CHECK, 
 (I_FD, I_LISTENER_FD, I_SEQ, I_ARMED, I_LAST_SENSOR_T, I_FIRST_THRUST, I_HAS_OFF, I_OFF, I_T_US, I_T0, I_T_END,
  I_MATCH_TIME, I_N, I_STEP_US, I_PHYS_US, I_W_DRAWS, I_S_DRAWS, I_EPOCH, I_ROWS, I_LOG, I_CRASHED, I_N_KEYS, I_RX_N,
  I_RESULT, I_ERRNO, I_TX_SIZE, I_T0_PENDING, I_GATE_FD, I_GATE_HAS, I_GATE_LATEST, I_GATE_LAG, I_HELD,
+ I_GATE_HELD_T,
  C_STEPS, C_ACTUATORS, C_NAN, C_CLAMPED, C_DISARMED, C_SENSOR, C_GPS, C_HSQ, C_RPM, C_ESC, C_ODOM, C_FRAMES_OUT,
  C_BYTES_OUT, C_FRAMES_IN, C_BYTES_IN, C_CRC_BYTES, C_DROPS, C_RECEIVED, C_SENT, C_ANSWERED, C_GATE_BAD,
- C_GATE_HOLDS) = range(54)
-I_SIZE = 54
+ C_GATE_HOLDS, C_GATE_STEP_RELEASES) = range(56)
+I_SIZE = 56
 # T: wall-clock state (monotonic seconds) and the timing sums it adds; the companion gate's clocks and bounds.
 (T_SLICE_END, T_STOP_BY, T_SENT, T_COMPUTE, T_WAIT, T_OVERLAPPED, T_GATE_DRAINED, T_GATE_LAST, T_GATE_RELEASE,
- T_GATE_READ, T_GATE_WAIT, T_GATE_HOLD_S) = range(12)
-T_SIZE = 12
+ T_GATE_READ, T_GATE_WAIT, T_GATE_HOLD_S, T_GATE_HELD_SINCE, T_GATE_STEP_RELEASE) = range(14)
+T_SIZE = 14
 # S rows: the interval streams in hil.STREAM_IDS order: the kernel's KIND (-1: not packed here), interval, next due.
 MAX_KEYS = 8  # (system, component) senders whose sequence numbers it follows
 
@@ -156,7 +157,17 @@ def steady_loop(I, T, rx, pfd, ts, S, keys, lastu, idle, P, tx, pay, f4, u4, SST
                     I[I_GATE_HAS] = 1
                     T[T_GATE_LAST] = _now(ts)
                 t_hold = _now(ts)
-                if I[I_GATE_HAS] != 0 and I[I_GATE_LATEST] < lim and t_hold - T[T_GATE_LAST] < T[T_GATE_RELEASE]:
+                held = I[I_GATE_HAS] != 0 and I[I_GATE_LATEST] < lim and t_hold - T[T_GATE_LAST] < T[T_GATE_RELEASE]
+                if held:  # CompanionGate.holding's step release: a step held step_release_s goes through
+                    if I[I_GATE_HELD_T] != t:
+                        I[I_GATE_HELD_T] = t
+                        T[T_GATE_HELD_SINCE] = t_hold
+                    elif t_hold - T[T_GATE_HELD_SINCE] >= T[T_GATE_STEP_RELEASE]:
+                        if T[T_GATE_HELD_SINCE] >= 0.0:
+                            I[C_GATE_STEP_RELEASES] += 1
+                            T[T_GATE_HELD_SINCE] = -1.0
+                        held = False
+                if held:
                     stop_ms = int((T[T_STOP_BY] - t_hold) * 1000.0)
                     if stop_ms <= 0:
                         return R_STOP_CHECK  # (the stop bound within a millisecond: Python's check, then on)
@@ -458,6 +469,8 @@ class SteadyLoop:
             I[I_GATE_HAS], I[I_GATE_LATEST] = (0, 0) if gate.latest_us is None else (1, gate.latest_us)
             T[T_GATE_DRAINED], T[T_GATE_LAST] = gate._drained_at, gate._last_wall
             T[T_GATE_RELEASE], T[T_GATE_READ], T[T_GATE_WAIT] = gate.release_s, gate.read_s, gate.hold_wait_s
+            I[I_GATE_HELD_T], T[T_GATE_HELD_SINCE], T[T_GATE_STEP_RELEASE] = (gate._held_t, gate._held_since,
+                                                                              gate.step_release_s)
         T[T_COMPUTE] = T[T_WAIT] = T[T_OVERLAPPED] = T[T_GATE_HOLD_S] = 0.0
         code = R_INTERRUPTED  # what the kernel's state says when a signal handler raises on its way back
         try:
@@ -470,6 +483,8 @@ class SteadyLoop:
                 if I[I_GATE_HAS]:
                     gate.latest_us = int(I[I_GATE_LATEST])
                 gate._drained_at, gate._last_wall = float(T[T_GATE_DRAINED]), float(T[T_GATE_LAST])
+                gate.step_releases += int(I[C_GATE_STEP_RELEASES])
+                gate._held_t, gate._held_since = int(I[I_GATE_HELD_T]), float(T[T_GATE_HELD_SINCE])
             self._fold(code)
         return code
 

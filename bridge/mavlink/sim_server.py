@@ -215,15 +215,21 @@ class CompanionGate:
     The companion sends the vehicle time of each ODOMETRY it has answered (8 bytes, little-endian µs;
     ``serve_offboard(gate=...)``) to this UDP port. The simulator does not step more than ``lag_us``
     ahead of it, so PX4, whose clock is the simulator's, runs as fast as PX4 and the companion go and
-    the companion's latency stays bounded in vehicle time. The lag covers a few ODOMETRY periods: an
-    ODOMETRY lost on a faulty link is never answered, and the next one comes only if PX4 runs on.
-    Before the first stamp, and once none has come for ``release_s`` of wall time (the companion
-    finished or died, or its stamps are lost), it holds nothing.
+    the companion's latency stays bounded in vehicle time. Before the first stamp, and once none has come for ``release_s`` of wall time (the companion
+    finished or died, or its stamps are lost), it holds nothing. A step held for ``step_release_s``
+    goes through: the companion may be waiting for an ODOMETRY that PX4 sends only once the simulator
+    runs on (one lost on a faulty link, or sent late), and a companion that is merely slow then sees
+    the simulator at most one step per ``step_release_s``, about real time.
     """
 
     MAX_LAG_US = 2**62  # (sim_fast's loop compares t - lag in int64: any stamp, no overflow)
+    # PX4's 8 ms ODOMETRY period and two of its 4 ms steps: the simulator reaches the step at which PX4 sends
+    # the next ODOMETRY (v1.13 sends some three steps after their own time), and no further, or the companion
+    # flies on older estimates than a real one would (docs/px4.md, "The companion gate's lag")
+    DEFAULT_LAG_US = 16_000
 
-    def __init__(self, port: int, lag_us: int = 24_000, release_s: float = 0.1, host: str = "127.0.0.1") -> None:
+    def __init__(self, port: int, lag_us: int = DEFAULT_LAG_US, release_s: float = 0.1, host: str = "127.0.0.1",
+                 step_release_s: float = 0.005) -> None:
         import socket
 
         if not 0 <= lag_us <= self.MAX_LAG_US:
@@ -231,7 +237,7 @@ class CompanionGate:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((host, port))
         self.sock.setblocking(False)
-        self.lag_us, self.release_s = int(lag_us), float(release_s)
+        self.lag_us, self.release_s, self.step_release_s = int(lag_us), float(release_s), float(step_release_s)
         self.read_s = _GATE_READ_S  # (sim_fast's loop reads the stamps and holds as holding() and wait() do)
         self.hold_wait_s = 0.002  # serve_hil's wait while it holds
         self.latest_us: int | None = None
@@ -240,6 +246,9 @@ class CompanionGate:
         self.holds = 0
         self.hold_s = 0.0
         self.bad_datagrams = 0
+        self.step_releases = 0  # held steps let through after step_release_s
+        self._held_t = -1  # the simulator time of the step held, and since when (wall)
+        self._held_since = 0.0
 
     def _drain(self) -> None:
         while True:
@@ -263,8 +272,18 @@ class CompanionGate:
             return False  # within the lag a newer stamp cannot make it hold: read every _GATE_READ_S only
         self._drained_at = now
         self._drain()
-        return (self.latest_us is not None and t_us - self.latest_us > self.lag_us
-                and time.monotonic() - self._last_wall < self.release_s)
+        now = time.monotonic()
+        if not (self.latest_us is not None and t_us - self.latest_us > self.lag_us
+                and now - self._last_wall < self.release_s):
+            return False
+        if self._held_t != t_us:
+            self._held_t, self._held_since = t_us, now
+        elif now - self._held_since >= self.step_release_s:
+            if self._held_since >= 0.0:  # (counted once per step)
+                self.step_releases += 1
+                self._held_since = -1.0
+            return False
+        return True
 
     def wait(self, timeout_s: float) -> None:
         import select
@@ -276,7 +295,7 @@ class CompanionGate:
 
     def statistics(self) -> dict[str, Any]:
         return {"holds": self.holds, "hold_s": self.hold_s, "lag_us": self.lag_us,
-                "bad_datagrams": self.bad_datagrams}
+                "step_releases": self.step_releases, "bad_datagrams": self.bad_datagrams}
 
     def close(self) -> None:
         self.sock.close()
@@ -526,10 +545,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="lockstep through a companion: UDP port (127.0.0.1) where the companion stamps the "
                         "ODOMETRY it answered (quadlink offboard --gate); the simulator stays within "
                         "--gate-lag-us of it")
-    p.add_argument("--gate-lag-us", type=int, default=24_000, metavar="US",
-                   help="how far the simulator may run ahead of the companion (default 24000: 3 ODOMETRY "
-                        "periods of PX4's 125 Hz, so that two ODOMETRY lost in a row do not stall it; quadlink run "
-                        "--mode px4 passes one period and two steps on a clean offboard link)")
+    p.add_argument("--gate-lag-us", type=int, default=CompanionGate.DEFAULT_LAG_US, metavar="US",
+                   help="how far the simulator may run ahead of the companion (default %(default)s: PX4's 8 ms "
+                        "ODOMETRY period and two 4 ms steps)")
     p.add_argument("--odometry-as", choices=("mocap", "vision"), default="mocap",
                    help="ODOMETRY's estimator_type: mocap (PX4 v1.13's EKF2 ignores it; default) or vision "
                         "(fused by EKF2 when its vision parameters are set: QUADLINK_EKF2_VISION=1)")
