@@ -199,7 +199,7 @@ def run_px4(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, *
     ungated, at ~2x under load, the v1.15 run was seen to oscillate (64 deg
     of tilt). So the simulator also waits for the companion's answers (its
     companion gate, ``sim --companion-gate``), which bounds the companion's
-    lag in vehicle time whatever the speed (``CompanionGate``).
+    lag in vehicle time whatever the speed, while it answers (``CompanionGate``).
 
     ``cpu``: where the chain runs, PX4 included (``bridge.cpu_affinity``): only a lockstep PX4 that
     quadlink starts is pinned (a running PX4's CPUs are its own; a free-running one keeps wall time).

@@ -565,8 +565,9 @@ def _stamp(t_us: int) -> bytes:
 
 
 def test_a_step_the_companion_gate_held_for_step_release_s_goes_through_then_the_next_one_is_held() -> None:
-    """A live companion that answers nothing new (it waits for an ODOMETRY that PX4 sends only once the
-    simulator runs on): each step is held step_release_s, then let through, once, and counted."""
+    """A live companion that has gone silent (it waits for an ODOMETRY that PX4 sends only once the
+    simulator runs on): each step is held step_release_s, then let through, once, and counted. One that
+    still answers, however slowly, is waited for."""
     from bridge.mavlink.sim_server import CompanionGate
 
     port = free_port(socket.SOCK_DGRAM)
@@ -588,6 +589,13 @@ def test_a_step_the_companion_gate_held_for_step_release_s_goes_through_then_the
         time.sleep(0.01)
         assert not gate.holding(24_000) and gate.step_releases == 3
         assert gate.statistics()["step_releases"] == 3
+        # a companion that answers, however slowly, is waited for: stamps every 10 ms, still behind
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 0.3:
+            tx.sendto(_stamp(16_000), ("127.0.0.1", port))
+            time.sleep(0.01)
+            assert gate.holding(28_000)
+        assert gate.step_releases == 3
     finally:
         tx.close()
         gate.close()

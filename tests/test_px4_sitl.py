@@ -9,8 +9,8 @@ Specification:
   holds it;
 - the mock autopilot and PX4 fly the same scenario on the same path within
   a factor of 2 of each other's RMS error (PX4's own spread run to run);
-- in lockstep the simulator stays within one ODOMETRY period and two HIL
-  steps (16 ms) of the companion's answers.
+- in lockstep the companion gate's lag is one ODOMETRY period and two HIL
+  steps (16 ms).
 (The MAVSDK client test against PX4 is in test_mavsdk_client.py.)
 
 Each test runs its own PX4 instance (its own ports) and stops it by PID.
@@ -126,8 +126,8 @@ def test_mock_and_px4_agree_on_the_rates_path(tmp_path: Path) -> None:
           f"({100 * (a - b) / b:+.0f} %)")
     assert mock["status"] == "completed", p.stdout + p.stderr
     # PX4's lockstep run is not repeatable to the mm: the companion answers within the gate's lag, not at
-    # a fixed vehicle time; measured 14.5-18.3 mm RMS over runs (docs/mock-autopilot.md) and 21.4 mm once in
-    # CI (2026-12-17), the mock 12.8 mm: the two agree within PX4's own spread, a factor of 2 either way
+    # a fixed vehicle time; measured 14.9-17.1 mm RMS over 15 runs at the gate's 16 ms (docs/px4.md), 21.4 mm
+    # once in CI at 24 ms (2026-12-17), the mock 12.8 mm: they agree within PX4's spread, a factor of 2 either way
     assert 0.5 * b <= a <= 2.0 * b, f"mock {a:.4f} m against PX4 {b:.4f} m"
 
 

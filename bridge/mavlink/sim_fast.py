@@ -162,10 +162,12 @@ def steady_loop(I, T, rx, pfd, ts, S, keys, lastu, idle, P, tx, pay, f4, u4, SST
                     if I[I_GATE_HELD_T] != t:
                         I[I_GATE_HELD_T] = t
                         T[T_GATE_HELD_SINCE] = t_hold
-                    elif t_hold - T[T_GATE_HELD_SINCE] >= T[T_GATE_STEP_RELEASE]:
-                        if T[T_GATE_HELD_SINCE] >= 0.0:
-                            I[C_GATE_STEP_RELEASES] += 1
-                            T[T_GATE_HELD_SINCE] = -1.0
+                    elif T[T_GATE_HELD_SINCE] == -np.inf:
+                        held = False  # (let through already, asked again before it stepped)
+                    elif (t_hold - T[T_GATE_HELD_SINCE] >= T[T_GATE_STEP_RELEASE]
+                          and t_hold - T[T_GATE_LAST] >= T[T_GATE_STEP_RELEASE]):  # (and the companion silent)
+                        I[C_GATE_STEP_RELEASES] += 1
+                        T[T_GATE_HELD_SINCE] = -np.inf
                         held = False
                 if held:
                     stop_ms = int((T[T_STOP_BY] - t_hold) * 1000.0)

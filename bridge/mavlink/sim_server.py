@@ -215,11 +215,10 @@ class CompanionGate:
     The companion sends the vehicle time of each ODOMETRY it has answered (8 bytes, little-endian µs;
     ``serve_offboard(gate=...)``) to this UDP port. The simulator does not step more than ``lag_us``
     ahead of it, so PX4, whose clock is the simulator's, runs as fast as PX4 and the companion go and
-    the companion's latency stays bounded in vehicle time. Before the first stamp, and once none has come for ``release_s`` of wall time (the companion
-    finished or died, or its stamps are lost), it holds nothing. A step held for ``step_release_s``
-    goes through: the companion may be waiting for an ODOMETRY that PX4 sends only once the simulator
-    runs on (one lost on a faulty link, or sent late), and a companion that is merely slow then sees
-    the simulator at most one step per ``step_release_s``, about real time.
+    the companion's latency stays bounded in vehicle time. Before the first stamp, and once none has
+    come for ``release_s`` of wall time (the companion finished or died, or its stamps are lost), it holds nothing. A step held for ``step_release_s``
+    while no stamp came for as long goes through: the companion is then waiting for an ODOMETRY that
+    PX4 sends only once the simulator runs on (one lost on a faulty link, or sent late).
     """
 
     MAX_LAG_US = 2**62  # (sim_fast's loop compares t - lag in int64: any stamp, no overflow)
@@ -248,7 +247,7 @@ class CompanionGate:
         self.bad_datagrams = 0
         self.step_releases = 0  # held steps let through after step_release_s
         self._held_t = -1  # the simulator time of the step held, and since when (wall)
-        self._held_since = 0.0
+        self._held_since = 0.0  # (-inf once let through)
 
     def _drain(self) -> None:
         while True:
@@ -278,10 +277,13 @@ class CompanionGate:
             return False
         if self._held_t != t_us:
             self._held_t, self._held_since = t_us, now
-        elif now - self._held_since >= self.step_release_s:
-            if self._held_since >= 0.0:  # (counted once per step)
-                self.step_releases += 1
-                self._held_since = -1.0
+        elif self._held_since == -math.inf:
+            return False  # (let through already, asked again before it stepped)
+        elif now - self._held_since >= self.step_release_s and now - self._last_wall >= self.step_release_s:
+            # held that long, and the companion silent as long: it waits for PX4 (a companion that answers,
+            # however slowly, is waited for)
+            self.step_releases += 1
+            self._held_since = -math.inf
             return False
         return True
 
@@ -544,7 +546,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--companion-gate", type=int, default=None, metavar="PORT",
                    help="lockstep through a companion: UDP port (127.0.0.1) where the companion stamps the "
                         "ODOMETRY it answered (quadlink offboard --gate); the simulator stays within "
-                        "--gate-lag-us of it")
+                        "--gate-lag-us of it while it answers")
     p.add_argument("--gate-lag-us", type=int, default=CompanionGate.DEFAULT_LAG_US, metavar="US",
                    help="how far the simulator may run ahead of the companion (default %(default)s: PX4's 8 ms "
                         "ODOMETRY period and two 4 ms steps)")
