@@ -117,6 +117,7 @@ def _stop(p: subprocess.Popen, wait_s: float = 5.0, grace_s: float = 0.0) -> int
 
 
 PX4_STEP_US = 4000  # PX4 SITL's HIL step (250 Hz)
+PX4_ODOMETRY_PERIOD_US = 8000  # what PX4 streams to a companion in lockstep, whatever is asked (docs/px4.md)
 LANDING_WAIT_S = 60.0  # wall-clock bound on the autopilot's failsafe landing after the companion has gone
 SIM_MARGIN_S = 120.0  # vehicle time the simulator runs past the scenario's duration at most
 
@@ -219,7 +220,8 @@ def run_px4(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, *
     sim_args = ["--speed", "1", "--free-run"] if free_run else ["--speed", f"{speed:g}"]
     sim_args += ["--step-us", str(PX4_STEP_US), "--wind-clock", "takeoff",
                  "--odometry-as", "vision" if vision else "mocap"]
-    offboard_args: list[str] = []
+    # the rotor speeds and the land detector as often as PX4's ODOMETRY, not twice as often
+    offboard_args: list[str] = ["--state-interval-us", str(PX4_ODOMETRY_PERIOD_US)]
     if not free_run:
         # lockstep through the companion too (bridge.mavlink.sim_server.CompanionGate): PX4 does not wait
         gate_port = _free_port(socket.SOCK_DGRAM)

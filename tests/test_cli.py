@@ -66,3 +66,11 @@ def test_a_cpu_that_is_no_cpu_is_exit_code_2_before_anything_runs(tmp_path):
         r = quadlink("run", "scenarios/ci_smoke.yaml", "--mode", mode, "--cpu", value, "--out", str(out))
         assert r.returncode == 2 and "--cpu" in r.stderr and says in r.stderr and "Traceback" not in r.stderr
         assert not out.exists()  # nothing ran
+
+
+def test_a_companion_rate_or_state_interval_out_of_range_is_exit_code_2_naming_the_option():
+    for option, value, says in (("--rate", "5000", "expected a control rate in (0, 1000] Hz"),
+                                ("--rate", "nan", "expected a control rate in (0, 1000] Hz"),
+                                ("--state-interval-us", "-5", "expected microseconds from 0 to 1000000")):
+        r = quadlink("offboard", "scenarios/ci_smoke.yaml", option, value, "--timeout", "2")
+        assert r.returncode == 2 and option in r.stderr and says in r.stderr and "Traceback" not in r.stderr, r.stderr

@@ -183,6 +183,19 @@ def test_telemetry_is_requested_at_the_control_rate():
     assert m.MAVLINK_MSG_ID_EXTENDED_SYS_STATE in req and m.MAVLINK_MSG_ID_SYS_STATUS in req
 
 
+def test_the_rotor_speeds_and_land_detector_are_asked_at_the_state_interval_when_one_is_given():
+    """PX4 gives ODOMETRY every 8 ms in lockstep whatever is asked: ESC_STATUS and EXTENDED_SYS_STATE
+    at the 4 ms control period would only double the datagrams the companion reads."""
+    f = FakePx4(control_rate_hz=250.0, state_interval_us=8000)
+    f.configured()
+    req = {int(c.param1): c.param2 for c in f.commands() if c.command == m.MAV_CMD_SET_MESSAGE_INTERVAL}
+    assert req[m.MAVLINK_MSG_ID_ODOMETRY] == 4000.0
+    assert req[MAVLINK_MSG_ID_ESC_STATUS] == req[m.MAVLINK_MSG_ID_EXTENDED_SYS_STATE] == 8000.0
+    for bad in (-1, 1_000_001, 2.5):
+        with pytest.raises(ValueError, match="state_interval_us"):
+            OffboardConfig(state_interval_us=bad)
+
+
 def test_the_onboard_streams_the_companion_does_not_read_are_turned_off_after_its_own_requests():
     """PX4's onboard link streams ~25 messages by default; the companion reads a few. Once its own requests
     are answered it asks (interval -1, unacknowledged) for the rest to stop, all together with one answer:

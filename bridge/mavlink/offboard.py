@@ -445,6 +445,10 @@ class OffboardConfig:
     # autopilot's GPS_GLOBAL_ORIGIN places its local frame in the world exactly
     prestream_s: float = 1.2  # > PX4's 1 s
     use_rotor_speeds: bool = True  # ask ESC_STATUS for the controller's rotor speeds
+    # ESC_STATUS and EXTENDED_SYS_STATE (the rotor speeds, the land detector) at this vehicle-time interval
+    # [us]; 0: the control period. Faster than the autopilot's ODOMETRY they only add datagrams to read
+    # (PX4 sends ODOMETRY every 8 ms in lockstep, whatever is asked: bridge.mock_run)
+    state_interval_us: int = 0
     # after its own requests, ask the autopilot to stop the streams of PX4's onboard link it does not read
     # (_UNREAD_STREAMS: ~25 by default, the autopilot's work and every datagram's wake-up here)
     quiet_unread_streams: bool = True
@@ -480,6 +484,9 @@ class OffboardConfig:
             raise ValueError("duration_s must be > 0 and prestream_s >= 1 (PX4 needs 1 s of stream)")
         if self.land not in ("autopilot", "offboard"):
             raise ValueError(f"land: expected autopilot | offboard, found {self.land!r}")
+        if not (isinstance(self.state_interval_us, int) and 0 <= self.state_interval_us <= 1_000_000):
+            raise ValueError(f"state_interval_us: expected microseconds from 0 to 1000000, found "
+                             f"{self.state_interval_us!r}")
 
     @property
     def control_period_us(self) -> int:
@@ -1286,12 +1293,13 @@ class OffboardCompanion:
         cfg = self.config
         self.phase = "configure"
         iv = float(cfg.control_period_us)
-        # EXTENDED_SYS_STATE at the control rate too: the autopilot's land detector is the controller's
+        # EXTENDED_SYS_STATE as often as ESC_STATUS: the autopilot's land detector is the controller's
         # "landed" input (its ground hold)
-        wanted = [(m.MAVLINK_MSG_ID_ODOMETRY, iv, True), (m.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, iv, False),
+        iv_state = float(cfg.state_interval_us or cfg.control_period_us)
+        wanted = [(m.MAVLINK_MSG_ID_ODOMETRY, iv, True), (m.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, iv_state, False),
                   (m.MAVLINK_MSG_ID_SYS_STATUS, 500_000.0, False)]
         if cfg.use_rotor_speeds:
-            wanted.insert(1, (MAVLINK_MSG_ID_ESC_STATUS, iv, False))
+            wanted.insert(1, (MAVLINK_MSG_ID_ESC_STATUS, iv_state, False))
         if cfg.home is not None:
             wanted.append((m.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, 0.0, False))  # asked once (REQUEST_MESSAGE)
         self._config_left = [w for w in wanted]
@@ -1984,6 +1992,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--land", choices=("autopilot", "offboard"), default="autopilot",
                    help="land with MAV_CMD_NAV_LAND (default) or with our own descent")
     p.add_argument("--no-rotor-speeds", action="store_true", help="do not use ESC_STATUS rotor speeds")
+    p.add_argument("--state-interval-us", type=int, default=0, metavar="US",
+                   help="ask ESC_STATUS and EXTENDED_SYS_STATE at this interval (default 0: the control period; "
+                        "quadlink run --mode px4 passes PX4's 8 ms ODOMETRY period)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
                    help="override a scenario value (repeatable)")
     p.add_argument("--timeout", type=float, default=None, metavar="S", help="give up after S wall seconds")
@@ -2083,6 +2094,10 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
         print(f"quadlink offboard: {msg}", file=sys.stderr, flush=True)
 
     try:
+        if not (math.isfinite(args.rate) and 0 < args.rate <= 1000):
+            raise ValueError(f"--rate {args.rate:g}: expected a control rate in (0, 1000] Hz")
+        if not 0 <= args.state_interval_us <= 1_000_000:
+            raise ValueError(f"--state-interval-us {args.state_interval_us}: expected microseconds from 0 to 1000000")
         ep = parse_endpoint(args.connect, 14540)
         if ep.scheme != "udp":
             raise ValueError(f"--connect {args.connect!r}: expected udp://HOST:PORT")
@@ -2116,7 +2131,8 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
                          initial_position_m=(0.0, 0.0, 0.0) if vision else tuple(scenario.initial.position_m),
                          home=None if vision else scenario.sensors.home,
                          use_rotor_speeds=not args.no_rotor_speeds, land=args.land,
-                         reengage_after_link_loss=c.reengage_after_link_loss)
+                         reengage_after_link_loss=c.reengage_after_link_loss,
+                         state_interval_us=args.state_interval_us)
     on_step, close = (None, lambda: None)
     if args.log:
         on_step, close = _open_log(args.log, controller)
