@@ -219,7 +219,10 @@ def run_px4(scenario: Scenario, out_dir: str | os.PathLike[str] | None = None, *
         ports = Px4Ports(0 if instance is None else int(instance))
     sim_args = ["--speed", "1", "--free-run"] if free_run else ["--speed", f"{speed:g}"]
     sim_args += ["--step-us", str(PX4_STEP_US), "--wind-clock", "takeoff",
-                 "--odometry-as", "vision" if vision else "mocap"]
+                 "--odometry-as", "vision" if vision else "mocap",
+                 # PX4's simulator module reads neither (SimulatorMavlink::handle_message, v1.13 and v1.15), and
+                 # the compiled loop would hand their steps to Python
+                 "--stream", "HEARTBEAT=0", "--stream", "ESC_INFO=0"]
     # the rotor speeds and the land detector as often as PX4's ODOMETRY, not twice as often
     offboard_args: list[str] = ["--state-interval-us", str(PX4_ODOMETRY_PERIOD_US)]
     if not free_run:

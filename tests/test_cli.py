@@ -71,6 +71,26 @@ def test_a_cpu_that_is_no_cpu_is_exit_code_2_before_anything_runs(tmp_path):
 def test_a_companion_rate_or_state_interval_out_of_range_is_exit_code_2_naming_the_option():
     for option, value, says in (("--rate", "5000", "expected a control rate in (0, 1000] Hz"),
                                 ("--rate", "nan", "expected a control rate in (0, 1000] Hz"),
-                                ("--state-interval-us", "-5", "expected microseconds from 0 to 1000000")):
+                                ("--state-interval-us", "-5", "expected microseconds from 0 to 100000"),
+                                ("--state-interval-us", "200000", "the rotor speeds' freshness")):
         r = quadlink("offboard", "scenarios/ci_smoke.yaml", option, value, "--timeout", "2")
         assert r.returncode == 2 and option in r.stderr and says in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_a_stream_interval_that_is_no_stream_or_no_interval_is_exit_code_2_naming_the_option():
+    for spec, says in (("FOO=3", "expected NAME=US with NAME one of HEARTBEAT"),
+                       ("HEARTBEAT=-1", "expected an interval in microseconds from 0 (off)"),
+                       ("ESC_INFO", "expected NAME=US")):
+        r = quadlink("sim", "scenarios/ci_smoke.yaml", "--stream", spec)
+        assert r.returncode == 2 and "--stream" in r.stderr and says in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_stream_intervals_name_the_simulators_config_fields():
+    from bridge.mavlink.hil import HilConfig
+    from bridge.mavlink.sim_server import _STREAM_FIELDS, _stream_intervals
+
+    assert _stream_intervals(["HEARTBEAT=0", "esc_info=0", "ODOMETRY=8000"]) == {
+        "heartbeat_interval_us": 0, "esc_info_interval_us": 0, "odometry_interval_us": 8000}
+    cfg = HilConfig.for_step(4000, **_stream_intervals(["HEARTBEAT=0", "HIL_STATE_QUATERNION=20000"]))
+    assert cfg.heartbeat_interval_us == 0 and cfg.state_interval_us == 20000 and cfg.odometry_interval_us == 4000
+    assert all(hasattr(cfg, field) for field in _STREAM_FIELDS.values())

@@ -589,13 +589,22 @@ def test_a_step_the_companion_gate_held_for_step_release_s_goes_through_then_the
         time.sleep(0.01)
         assert not gate.holding(24_000) and gate.step_releases == 3
         assert gate.statistics()["step_releases"] == 3
-        # a companion that answers, however slowly, is waited for: stamps every 10 ms, still behind
-        t0 = time.monotonic()
+        # a companion whose stamps come less than step_release_s apart is waited for: a newer one every
+        # 10 ms, each still behind ...
+        t0, stamp = time.monotonic(), 16_000
         while time.monotonic() - t0 < 0.3:
-            tx.sendto(_stamp(16_000), ("127.0.0.1", port))
+            stamp += 10
+            tx.sendto(_stamp(stamp), ("127.0.0.1", port))
             time.sleep(0.01)
             assert gate.holding(28_000)
         assert gate.step_releases == 3
+        # ... but a stale or repeated stamp is no answer: the step goes through as from a silent companion
+        t0 = time.monotonic()
+        while gate.holding(28_000):
+            tx.sendto(_stamp(stamp), ("127.0.0.1", port))
+            assert time.monotonic() - t0 < 1.0
+            time.sleep(0.01)
+        assert gate.step_releases == 4
     finally:
         tx.close()
         gate.close()

@@ -191,7 +191,7 @@ def test_the_rotor_speeds_and_land_detector_are_asked_at_the_state_interval_when
     req = {int(c.param1): c.param2 for c in f.commands() if c.command == m.MAV_CMD_SET_MESSAGE_INTERVAL}
     assert req[m.MAVLINK_MSG_ID_ODOMETRY] == 4000.0
     assert req[MAVLINK_MSG_ID_ESC_STATUS] == req[m.MAVLINK_MSG_ID_EXTENDED_SYS_STATE] == 8000.0
-    for bad in (-1, 1_000_001, 2.5):
+    for bad in (-1, 100_001, 2.5):  # (rarer than the rotor speeds' 0.1 s freshness: refused)
         with pytest.raises(ValueError, match="state_interval_us"):
             OffboardConfig(state_interval_us=bad)
 

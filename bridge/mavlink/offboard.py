@@ -12,9 +12,9 @@ The sequence (``phase``):
    real autopilot type) selects the target system.
 2. ``configure``: MAV_CMD_SET_MESSAGE_INTERVAL for what the controller needs,
    at the rate it needs: ODOMETRY at the control rate (required), ESC_STATUS
-   at the control rate (rotor speeds; optional), EXTENDED_SYS_STATE at the
-   control rate (the autopilot's land detector is the controller's
-   ``landed`` input) and SYS_STATUS 2 Hz; with the scenario's ``home`` known,
+   (rotor speeds; optional) and EXTENDED_SYS_STATE (the autopilot's land
+   detector is the controller's ``landed`` input) at the control rate or
+   ``state_interval_us``, and SYS_STATUS 2 Hz; with the scenario's ``home`` known,
    GPS_GLOBAL_ORIGIN once (REQUEST_MESSAGE), which places the autopilot's
    local frame (its EKF origin) in the scenario's world frame exactly;
    otherwise the local origin is taken to be ``initial_position_m``. Every command is retried (0.5 s, 3 times, like MAVSDK)
@@ -428,7 +428,8 @@ def _log_row(row, t_s, t_us, M, RF, U, u, sp, sat, tel, tel_idx, n_fixed):
 
 @dataclass(frozen=True)
 class OffboardConfig:
-    """The companion's settings. Host-clock intervals in microseconds; vehicle-time ones in seconds."""
+    """The companion's settings. Host-clock intervals in microseconds; vehicle-time ones in seconds, but
+    the stream intervals asked of the autopilot (SET_MESSAGE_INTERVAL's microseconds)."""
 
     interface: Literal["actuators", "rates"] = "actuators"
     control_rate_hz: float = 250.0  # PX4 SITL's 250 Hz: one setpoint per HIL step
@@ -484,9 +485,10 @@ class OffboardConfig:
             raise ValueError("duration_s must be > 0 and prestream_s >= 1 (PX4 needs 1 s of stream)")
         if self.land not in ("autopilot", "offboard"):
             raise ValueError(f"land: expected autopilot | offboard, found {self.land!r}")
-        if not (isinstance(self.state_interval_us, int) and 0 <= self.state_interval_us <= 1_000_000):
-            raise ValueError(f"state_interval_us: expected microseconds from 0 to 1000000, found "
-                             f"{self.state_interval_us!r}")
+        most = int(self.rotor_speed_max_age_s * 1e6)  # (rarer, the rotor speeds would expire between them)
+        if not (isinstance(self.state_interval_us, int) and 0 <= self.state_interval_us <= most):
+            raise ValueError(f"state_interval_us: expected microseconds from 0 to {most} (rotor_speed_max_age_s), "
+                             f"found {self.state_interval_us!r}")
 
     @property
     def control_period_us(self) -> int:
@@ -2096,8 +2098,10 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
     try:
         if not (math.isfinite(args.rate) and 0 < args.rate <= 1000):
             raise ValueError(f"--rate {args.rate:g}: expected a control rate in (0, 1000] Hz")
-        if not 0 <= args.state_interval_us <= 1_000_000:
-            raise ValueError(f"--state-interval-us {args.state_interval_us}: expected microseconds from 0 to 1000000")
+        most = int(OffboardConfig.rotor_speed_max_age_s * 1e6)
+        if not 0 <= args.state_interval_us <= most:
+            raise ValueError(f"--state-interval-us {args.state_interval_us}: expected microseconds from 0 to {most} "
+                             "(the rotor speeds' freshness)")
         ep = parse_endpoint(args.connect, 14540)
         if ep.scheme != "udp":
             raise ValueError(f"--connect {args.connect!r}: expected udp://HOST:PORT")

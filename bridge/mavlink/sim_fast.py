@@ -152,10 +152,10 @@ def steady_loop(I, T, rx, pfd, ts, S, keys, lastu, idle, P, tx, pay, f4, u4, SST
                         I[C_GATE_BAD] += 1
                         continue
                     stamp = np.int64(get_uint(gbuf, 0, 8, 0, 8))
-                    if I[I_GATE_HAS] == 0 or stamp > I[I_GATE_LATEST]:
+                    if I[I_GATE_HAS] == 0 or stamp > I[I_GATE_LATEST]:  # (a stale or repeated stamp: no answer)
                         I[I_GATE_LATEST] = stamp
-                    I[I_GATE_HAS] = 1
-                    T[T_GATE_LAST] = _now(ts)
+                        I[I_GATE_HAS] = 1
+                        T[T_GATE_LAST] = _now(ts)
                 t_hold = _now(ts)
                 held = I[I_GATE_HAS] != 0 and I[I_GATE_LATEST] < lim and t_hold - T[T_GATE_LAST] < T[T_GATE_RELEASE]
                 if held:  # CompanionGate.holding's step release: a step held step_release_s goes through

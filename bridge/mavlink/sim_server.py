@@ -216,9 +216,10 @@ class CompanionGate:
     ``serve_offboard(gate=...)``) to this UDP port. The simulator does not step more than ``lag_us``
     ahead of it, so PX4, whose clock is the simulator's, runs as fast as PX4 and the companion go and
     the companion's latency stays bounded in vehicle time. Before the first stamp, and once none has
-    come for ``release_s`` of wall time (the companion finished or died, or its stamps are lost), it holds nothing. A step held for ``step_release_s``
-    while no stamp came for as long goes through: the companion is then waiting for an ODOMETRY that
-    PX4 sends only once the simulator runs on (one lost on a faulty link, or sent late).
+    come for ``release_s`` of wall time (the companion finished or died, or its stamps are lost), it
+    holds nothing. A step held for ``step_release_s`` while no newer stamp came for as long goes
+    through: the companion is then waiting for an ODOMETRY that PX4 sends only once the simulator runs
+    on (one lost on a faulty link, or sent late). A stale or repeated stamp is no answer.
     """
 
     MAX_LAG_US = 2**62  # (sim_fast's loop compares t - lag in int64: any stamp, no overflow)
@@ -261,8 +262,9 @@ class CompanionGate:
                 self.bad_datagrams += 1
                 continue
             t = int.from_bytes(data, "little", signed=True)
-            self.latest_us = t if self.latest_us is None else max(self.latest_us, t)
-            self._last_wall = time.monotonic()
+            if self.latest_us is None or t > self.latest_us:  # (a stale or repeated stamp is no answer)
+                self.latest_us = t
+                self._last_wall = time.monotonic()
 
     def holding(self, t_us: int) -> bool:
         """True while the simulator at ``t_us`` must wait for the companion."""
@@ -280,8 +282,8 @@ class CompanionGate:
         elif self._held_since == -math.inf:
             return False  # (let through already, asked again before it stepped)
         elif now - self._held_since >= self.step_release_s and now - self._last_wall >= self.step_release_s:
-            # held that long, and the companion silent as long: it waits for PX4 (a companion that answers,
-            # however slowly, is waited for)
+            # held that long, and no newer stamp for as long: the companion waits for PX4 (one whose stamps
+            # come less than step_release_s apart is waited for)
             self.step_releases += 1
             self._held_since = -math.inf
             return False
@@ -521,6 +523,31 @@ def _kernel_share(ru0: resource.struct_rusage) -> dict[str, Any]:
 
 
 # ----------------------------------------------------------------------------- CLI
+# ``--stream NAME=US``: the HilConfig field of each interval stream
+_STREAM_FIELDS = {"HEARTBEAT": "heartbeat_interval_us", "HIL_STATE_QUATERNION": "state_interval_us",
+                  "RAW_RPM": "raw_rpm_interval_us", "ESC_STATUS": "esc_status_interval_us",
+                  "ESC_INFO": "esc_info_interval_us", "BATTERY_STATUS": "battery_interval_us",
+                  "ODOMETRY": "odometry_interval_us"}
+
+
+def _stream_intervals(specs: Sequence[str]) -> dict[str, int]:
+    """``--stream`` values as HilConfig keyword arguments; ValueError naming the option and the value."""
+    out: dict[str, int] = {}
+    for spec in specs:
+        name, sep, value = spec.partition("=")
+        field = _STREAM_FIELDS.get(name.strip().upper())
+        if not sep or field is None:
+            raise ValueError(f"--stream {spec!r}: expected NAME=US with NAME one of {', '.join(_STREAM_FIELDS)}")
+        try:
+            us = int(value)
+        except ValueError:
+            us = -1
+        if not 0 <= us <= 60_000_000:
+            raise ValueError(f"--stream {spec!r}: expected an interval in microseconds from 0 (off) to 60000000")
+        out[field] = us
+    return out
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The ``quadlink sim`` options (for the lead's bridge/cli.py subparser)."""
     p.add_argument("scenario", help="scenario YAML file")
@@ -541,6 +568,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--wind-clock", choices=("sim", "takeoff"), default="sim",
                    help="sim: wind(t) on the simulator clock (default); takeoff: calm until the first armed "
                         "non-zero motor command, then wind(t - t_takeoff), the in-process run's phase")
+    p.add_argument("--stream", action="append", default=[], metavar="NAME=US", dest="streams",
+                   help="the interval of one of the simulator's streams in simulator microseconds, 0: off "
+                        f"(repeatable; {', '.join(_STREAM_FIELDS)}); the autopilot's SET_MESSAGE_INTERVAL "
+                        "still sets it")
     p.add_argument("--boot-steps", type=int, default=HilConfig.boot_steps, metavar="N",
                    help="steps sent before the first actuator message, then wait (default %(default)s)")
     p.add_argument("--companion-gate", type=int, default=None, metavar="PORT",
@@ -604,9 +635,14 @@ def run_from_args(args: argparse.Namespace, stop: Callable[[], bool] | None = No
         say(f"{args.scenario}: {e.strerror or e}")
         return EXIT_BAD_INPUT
     try:
+        streams = _stream_intervals(args.streams)
+    except ValueError as e:
+        say(str(e))
+        return EXIT_BAD_INPUT
+    try:
         estimator = {"mocap": mavlink2.MAV_ESTIMATOR_TYPE_MOCAP, "vision": mavlink2.MAV_ESTIMATOR_TYPE_VISION}
         config = HilConfig.for_step(args.step_us, lockstep=not args.free_run, boot_steps=args.boot_steps,
-                                    odometry_estimator_type=estimator[args.odometry_as])
+                                    odometry_estimator_type=estimator[args.odometry_as], **streams)
     except ValueError as e:
         say(f"--step-us/--boot-steps: {e}")
         return EXIT_BAD_INPUT
