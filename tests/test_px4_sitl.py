@@ -10,7 +10,9 @@ Specification:
 - the mock autopilot and PX4 fly the same scenario on the same path within
   a factor of 2 of each other's RMS error (PX4's own spread run to run);
 - in lockstep the companion gate's lag is one ODOMETRY period and two HIL
-  steps (16 ms).
+  steps (16 ms);
+- the simulator sends PX4 no HEARTBEAT or ESC_INFO, and the companion gets
+  ESC_STATUS and EXTENDED_SYS_STATE about once per ODOMETRY.
 (The MAVSDK client test against PX4 is in test_mavsdk_client.py.)
 
 Each test runs its own PX4 instance (its own ports) and stops it by PID.
@@ -97,6 +99,15 @@ def test_each_readme_px4_command_flies_section_5_3_through_px4(k: int, tmp_path:
     if "--free-run" not in cmd:  # the companion gate's lag, as the simulator took it
         gate = s["mavlink"]["programs"]["sim"]["timing"]["companion_gate"]
         assert gate["lag_us"] == 16_000, gate
+    # the simulator sends PX4 only what its simulator module reads; the companion reads the rotor speeds and
+    # the land detector as often as ODOMETRY, not twice as often (docs/px4.md)
+    sent = s["mavlink"]["programs"]["sim"]["link"]["messages_out"]
+    assert not {"HEARTBEAT", "ESC_INFO"} & set(sent) and sent["HIL_SENSOR"] > 1000, sent
+    if "--free-run" not in cmd and not attach:
+        got = json.loads((tmp_path / "offboard_stats.json").read_text())["link"]["messages_in"]
+        # (PX4 v1.13 SITL sends no ESC_STATUS at all, asked or not)
+        assert got.get("ESC_STATUS", 0) <= 1.2 * got["ODOMETRY"], got
+        assert 0.5 * got["ODOMETRY"] <= got["EXTENDED_SYS_STATE"] <= 1.2 * got["ODOMETRY"], got
     fe, rms = s["final_position_error_m"], s["rms_position_error_m"]
     actuators = s["interface"] == "actuators"
     if actuators:
